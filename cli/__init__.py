@@ -1,0 +1,1 @@
+"""The ``kittishape`` command line (click)."""

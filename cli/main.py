@@ -1,0 +1,195 @@
+"""``kittishape``: dense, temporally consistent car shapes from KITTI-style lidar tracks."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import click
+
+from kittishape.errors import UserError
+
+
+class _Group(click.Group):
+    """Turns a :class:`UserError` into one line on stderr and exit status 2."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except UserError as e:
+            click.echo(f"kittishape: error: {e}", err=True)
+            sys.exit(2)
+        except KeyboardInterrupt:
+            click.echo("kittishape: interrupted (finished tracklets are kept)", err=True)
+            sys.exit(130)
+
+
+def _frames(_ctx, _param, value: str | None) -> tuple[int, int] | None:
+    if value is None:
+        return None
+    try:
+        a, b = value.split(":")
+        lo, hi = int(a or 0), int(b) if b else 10**9
+    except ValueError:
+        raise click.BadParameter("expected A:B (frames A to B-1), e.g. 0:30") from None
+    if hi <= lo:
+        raise click.BadParameter("B must be greater than A")
+    return lo, hi
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="kittishape")
+def cli() -> None:
+    """Complete sparse, badly aligned lidar observations of tracked cars into dense,
+    temporally consistent shapes (Shi et al., "Temporal Point Cloud Completion with Pose
+    Disturbance")."""
+
+
+@cli.command()
+@click.option("--seq", type=int, required=True, help="Sequence number (17 means 0017).")
+@click.option("--root", type=click.Path(path_type=Path), default=None,
+              help="KITTI tracking root holding training/ and testing/ "
+                   "[default: $KITTISHAPE_ROOT, else the embedded simulated sequences].")
+@click.option("--split", type=click.Choice(["training", "testing"]), default="training",
+              show_default=True)
+@click.option("--tracks", default=None,
+              help="AB3DMOT results (data_0 folder or SSSS.txt, or a trk_withid_0 folder), or "
+                   "'gt' for label_02 [default: <root>/<split>/tracker/data_0].")
+@click.option("--out", type=click.Path(path_type=Path), default=None,
+              help="Results folder [default: results/<method>].")
+@click.option("--method", type=click.Choice(["temporal", "accumulate", "raw"]),
+              default="temporal", show_default=True)
+@click.option("--weights", type=click.Path(path_type=Path), default=None,
+              help="Network weights (.safetensors) [default: the shipped weights].")
+@click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True,
+              help="Frames of concurrent tracklets completed per forward pass.")
+@click.option("--min-score", type=float, default=None,
+              help="Keep tracks whose mean score reaches this [default: 3.24 for tracker "
+                   "output, AB3DMOT's Car threshold; none for gt].")
+@click.option("--frames", callback=_frames, default=None, metavar="A:B",
+              help="Only frames A..B-1.")
+@click.option("--class", "classes", multiple=True, default=("Car",), show_default=True,
+              help="Object type(s) to complete.")
+@click.option("--points", "n_points", type=click.IntRange(16), default=2048, show_default=True,
+              help="Input points per frame (crops are resampled to this).")
+@click.option("--margin", type=click.FloatRange(0), default=0.1, show_default=True,
+              help="Box enlargement per side for cropping, metres.")
+@click.option("--ground", type=click.FloatRange(0), default=0.1, show_default=True,
+              help="Drop crop points less than this above the box bottom, metres (0 keeps).")
+@click.option("--min-points", type=click.IntRange(1), default=5, show_default=True,
+              help="Frames with fewer crop points are recorded, not completed.")
+@click.option("--max-gap", type=click.IntRange(0), default=5, show_default=True,
+              help="A track missing for more frames restarts its temporal state.")
+@click.option("--precision", type=click.Choice(["fp32", "bf16"]), default="fp32",
+              show_default=True, help="Network arithmetic (bf16 is faster on AMX CPUs).")
+@click.option("--overwrite", is_flag=True, help="Replace an existing run in the results folder.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--quiet", "-q", is_flag=True, help="No progress bar or notes.")
+def complete(seq, root, split, tracks, out, method, weights, batch_size, min_score, frames,
+             classes, n_points, margin, ground, min_points, max_gap, precision, overwrite, seed,
+             quiet) -> None:
+    """Complete every tracked car of a sequence, frame by frame.
+
+    Writes OUT/SSSS/TTTT/FFFFFF.ply (normalised canonical frame), FFFFFF_velo.ply (velodyne
+    frame), frames.csv, consistency.csv and refined_tracks.txt.
+    """
+    from kittishape.consistency import format_summary, summarise
+    from kittishape.frames import CropConfig
+    from kittishape.pipeline import CompletionPipeline, PipelineConfig
+
+    root = _resolve_root(root, seq, quiet)
+    out = out or Path("results") / method
+    cfg = PipelineConfig(
+        seq=seq, root=str(root), split=split, tracks=tracks, out=str(out), method=method,
+        weights=str(weights) if weights else None, batch_size=batch_size, min_score=min_score,
+        frames=frames, seed=seed, classes=tuple(classes), max_gap=max_gap, n_out=2048,
+        precision=precision,
+        crop=CropConfig(n_points=n_points, margin=margin, ground=ground, min_points=min_points),
+    )
+    summary = CompletionPipeline(cfg, quiet=quiet, overwrite=overwrite).run()
+    import pandas as pd
+
+    cons = pd.read_csv(summary.out_dir / "consistency.csv")
+    if not quiet:
+        click.echo(format_summary(summarise({method: cons})))
+    click.echo(f"{summary.frames_completed} frame(s) of {summary.tracklets} tracklet(s) "
+               f"completed -> {summary.out_dir}")
+
+
+def _resolve_root(root: Path | None, seq: int, quiet: bool) -> Path:
+    if root is not None:
+        return root
+    env = os.environ.get("KITTISHAPE_ROOT")
+    if env:
+        return Path(env)
+    from kittishape.sim.embedded import embedded_root
+
+    return embedded_root(seq, quiet=quiet)
+
+
+@cli.command()
+@click.argument("run_dirs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--seq", type=int, default=None, help="Sequence (if RUN_DIR holds several).")
+@click.option("--save/--no-save", default=True, show_default=True,
+              help="Rewrite consistency.csv in each run folder.")
+def consistency(run_dirs, seq, save) -> None:
+    """Recompute and print the inter-frame consistency (CD ×10⁴ per pair) of finished runs.
+
+    RUN_DIR is a results folder (results/accumulate) or one sequence in it (results/raw/0012);
+    give several to compare methods.
+    """
+    from kittishape.consistency import consistency_table, format_summary, summarise
+    from kittishape.formats.atomic import atomic_write_text
+
+    tables = {}
+    for rd in run_dirs:
+        seq_dirs = _seq_dirs(rd, seq)
+        import pandas as pd
+
+        parts = []
+        for sd in seq_dirs:
+            t = consistency_table(sd)
+            if save:
+                atomic_write_text(sd / "consistency.csv", t.to_csv(index=False,
+                                                                   float_format="%.6g"))
+            parts.append(t)
+        tables[_run_name(rd, seq_dirs, tables)] = pd.concat(parts, ignore_index=True)
+    click.echo("CD x1e4 between consecutive outputs (groups of 5 frames)")
+    click.echo(format_summary(summarise(tables)))
+
+
+def _seq_dirs(rd: Path, seq: int | None) -> list[Path]:
+    if not rd.is_dir():
+        raise UserError(f"results folder not found: {rd}")
+    if (rd / "frames.csv").is_file():
+        return [rd]
+    if seq is not None:
+        sd = rd / f"{seq:04d}"
+        if not (sd / "frames.csv").is_file():
+            raise UserError(f"{sd}: no finished run of sequence {seq:04d}")
+        return [sd]
+    dirs = sorted(p for p in rd.iterdir() if (p / "frames.csv").is_file())
+    if not dirs:
+        raise UserError(f"{rd}: no finished kittishape run (no SSSS/frames.csv)")
+    return dirs
+
+
+def _run_name(rd: Path, seq_dirs: list[Path], taken: dict) -> str:
+    import json
+
+    cfg = seq_dirs[0] / "config.json"
+    name = rd.name
+    if cfg.is_file():
+        name = json.loads(cfg.read_text()).get("identity", {}).get("method", name)
+    while name in taken:
+        name = f"{name}'"
+    return name
+
+
+def main() -> None:
+    cli(prog_name="kittishape")
+
+
+if __name__ == "__main__":
+    main()

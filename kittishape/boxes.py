@@ -1,0 +1,82 @@
+"""3D boxes: KITTI camera boxes ↔ object poses in the velodyne frame, and points-in-box tests.
+
+Object frame (metric): origin at the box's geometric centre, x along the heading (box length),
+y to the left, z up. The *normalised* object frame is the same scaled by 1 / (box diagonal), so
+the box fits the ball of radius 0.5.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from kittishape.formats.kitti import Calib, TrackRow
+
+
+def box_to_rect_pose(h: float, w: float, l: float, x: float, y: float, z: float, ry: float
+                     ) -> np.ndarray:
+    """Pose of the metric object frame in rectified camera coordinates.
+
+    Returns:
+        (4, 4) float64 rigid transform, object → rect camera.
+    """
+    c, s = math.cos(ry), math.sin(ry)
+    # camera y points down: "up" is −y; heading after a yaw ry about camera y is (cos, 0, −sin)
+    ex = np.array([c, 0.0, -s])
+    ez = np.array([0.0, -1.0, 0.0])
+    ey = np.cross(ez, ex)
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2] = ex, ey, ez
+    pose[:3, 3] = (x, y - h / 2.0, z)  # bottom centre → geometric centre
+    return pose
+
+
+def rect_pose_to_box(pose: np.ndarray) -> tuple[float, float, float, float]:
+    """Inverse of :func:`box_to_rect_pose` for the location and yaw.
+
+    Args:
+        pose: (4, 4) object → rect camera (rigid; a residual tilt is projected out).
+
+    Returns:
+        (x, y_centre, z, ry): geometric centre in rect camera coordinates and the yaw.
+    """
+    ex = pose[:3, 0]
+    ry = math.atan2(-ex[2], ex[0])
+    cx, cy, cz = pose[:3, 3]
+    return float(cx), float(cy), float(cz), ry
+
+
+def object_to_velo(row: TrackRow, calib: Calib) -> np.ndarray:
+    """(4, 4) float64, metric object frame → velodyne frame (affine; rigid up to calib error)."""
+    return calib.rect_to_velo @ box_to_rect_pose(row.h, row.w, row.l, row.x, row.y, row.z, row.ry)
+
+
+def box_diagonal(row: TrackRow) -> float:
+    """Box diagonal sqrt(h² + w² + l²) in metres: the normalisation scale."""
+    return math.sqrt(row.h**2 + row.w**2 + row.l**2)
+
+
+def points_in_box(points_obj: np.ndarray, l: float, w: float, h: float, margin: float = 0.0
+                  ) -> np.ndarray:
+    """Mask of points inside an axis-aligned object box enlarged by ``margin`` metres per side.
+
+    Args:
+        points_obj: (N, 3) points in the metric object frame.
+
+    Returns:
+        (N,) bool.
+    """
+    half = np.array([l / 2 + margin, w / 2 + margin, h / 2 + margin])
+    return np.all(np.abs(points_obj) <= half, axis=1)
+
+
+def transform(points: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """Apply a (4, 4) homogeneous transform to (N, 3) points."""
+    return points @ m[:3, :3].T + m[:3, 3]
+
+
+def box_corners(l: float, w: float, h: float) -> np.ndarray:
+    """(8, 3) corners of a box in its own metric object frame."""
+    sx, sy, sz = np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")
+    return np.stack([sx.ravel() * l / 2, sy.ravel() * w / 2, sz.ravel() * h / 2], axis=1)

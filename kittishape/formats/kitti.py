@@ -1,0 +1,318 @@
+"""KITTI file formats: velodyne scans, calibration, tracking labels, AB3DMOT results, oxts.
+
+Every reader raises :class:`~kittishape.errors.UserError` naming the file (and line) on bad input,
+so the CLI can report it in one line. Geometry conventions (KITTI devkit):
+
+- label / track ``location`` is the bottom centre of the box in rectified camera coordinates
+  (x right, y down, z forward), ``rotation_y`` the yaw about the camera y axis;
+- ``X_rect = R_rect · Tr_velo_cam · X_velo`` (homogeneous), so velodyne = that chain inverted.
+
+pykitti is not used: 0.3.1 imports cv2 without declaring it, and its tracking loader relies on
+pandas APIs removed in 2.0 (see docs/design.md).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from kittishape.errors import UserError
+
+__all__ = [
+    "Calib",
+    "TrackRow",
+    "format_track_line",
+    "read_ab3dmot",
+    "read_calib",
+    "read_label_02",
+    "read_object_label",
+    "read_oxts_poses",
+    "read_tracks",
+    "read_velodyne",
+    "write_velodyne",
+]
+
+
+# --------------------------------------------------------------------------------------- velodyne
+def read_velodyne(path: Path) -> np.ndarray:
+    """Read a KITTI velodyne scan.
+
+    Returns:
+        (N, 4) float32: x, y, z in metres (velodyne frame), reflectance in [0, 1].
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"velodyne scan not found: {path}")
+    size = path.stat().st_size
+    if size % 16:
+        raise UserError(f"{path}: size {size} B is not a multiple of 16 (N x 4 float32 expected)")
+    return np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+
+
+def write_velodyne(path: Path, points: np.ndarray) -> None:
+    """Write an (N, 4) float32 scan in KITTI's binary layout, atomically."""
+    from kittishape.formats.atomic import atomic_write_bytes
+
+    atomic_write_bytes(Path(path), np.ascontiguousarray(points, dtype=np.float32).tobytes())
+
+
+# ------------------------------------------------------------------------------------------ calib
+_CALIB_KEYS = {
+    "R_rect": "R_rect",
+    "R0_rect": "R_rect",
+    "Tr_velo_cam": "Tr_velo_cam",
+    "Tr_velo_to_cam": "Tr_velo_cam",
+    "Tr_imu_velo": "Tr_imu_velo",
+    "Tr_imu_to_velo": "Tr_imu_velo",
+}
+
+
+@dataclass(frozen=True)
+class Calib:
+    """Camera ↔ velodyne calibration of one sequence (all 4×4 homogeneous, float64)."""
+
+    P2: np.ndarray  # (3, 4) left colour camera projection
+    R_rect: np.ndarray  # (4, 4) rectifying rotation
+    Tr_velo_cam: np.ndarray  # (4, 4) velodyne → (unrectified) camera 0
+    Tr_imu_velo: np.ndarray | None = None  # (4, 4) imu → velodyne
+
+    @property
+    def velo_to_rect(self) -> np.ndarray:
+        """(4, 4) velodyne → rectified camera."""
+        return self.R_rect @ self.Tr_velo_cam
+
+    @property
+    def rect_to_velo(self) -> np.ndarray:
+        """(4, 4) rectified camera → velodyne."""
+        return np.linalg.inv(self.velo_to_rect)
+
+
+def _homog(m: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[: m.shape[0], : m.shape[1]] = m
+    return out
+
+
+def read_calib(path: Path) -> Calib:
+    """Read a tracking (or object) calib file in either key style.
+
+    Accepts the devkit style (``R_rect``, ``Tr_velo_cam`` without colons) and the object-benchmark
+    style used by AB3DMOT (``R0_rect:``, ``Tr_velo_to_cam:``).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"calib file not found: {path}")
+    values: dict[str, np.ndarray] = {}
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        parts = line.split()
+        if not parts:
+            continue
+        key = parts[0].rstrip(":")
+        try:
+            nums = np.array([float(v) for v in parts[1:]])
+        except ValueError:
+            raise UserError(f"{path}:{lineno}: non-numeric calib values for {key}") from None
+        values[_CALIB_KEYS.get(key, key)] = nums
+    for need, n in (("R_rect", 9), ("Tr_velo_cam", 12)):
+        if need not in values:
+            raise UserError(f"{path}: no {need} (or its object-style alias) in calib file")
+        if values[need].size != n:
+            raise UserError(f"{path}: {need} has {values[need].size} values, expected {n}")
+    p2 = values.get("P2", np.zeros(12))
+    imu = values.get("Tr_imu_velo")
+    return Calib(
+        P2=p2.reshape(3, 4),
+        R_rect=_homog(values["R_rect"].reshape(3, 3)),
+        Tr_velo_cam=_homog(values["Tr_velo_cam"].reshape(3, 4)),
+        Tr_imu_velo=_homog(imu.reshape(3, 4)) if imu is not None and imu.size == 12 else None,
+    )
+
+
+def write_calib(path: Path, calib: Calib) -> None:
+    """Write a calib file in the devkit key style (as the original tracking calibs)."""
+    from kittishape.formats.atomic import atomic_write_text
+
+    def fmt(m: np.ndarray) -> str:
+        return " ".join(f"{v:.12e}" for v in m.ravel())
+
+    p = calib.P2
+    lines = [f"P{i}: {fmt(p)}" for i in range(4)]
+    lines.append(f"R_rect {fmt(calib.R_rect[:3, :3])}")
+    lines.append(f"Tr_velo_cam {fmt(calib.Tr_velo_cam[:3, :4])}")
+    imu = calib.Tr_imu_velo if calib.Tr_imu_velo is not None else np.eye(4)
+    lines.append(f"Tr_imu_velo {fmt(imu[:3, :4])}")
+    atomic_write_text(Path(path), "\n".join(lines) + "\n")
+
+
+# ----------------------------------------------------------------------------------------- tracks
+@dataclass(frozen=True)
+class TrackRow:
+    """One box of one track in one frame (KITTI camera conventions, metres / radians)."""
+
+    frame: int
+    track_id: int
+    type: str
+    h: float
+    w: float
+    l: float
+    x: float  # bottom centre, rectified camera coordinates
+    y: float
+    z: float
+    ry: float
+    score: float = math.inf  # ground truth has no score: it passes every threshold
+    alpha: float = -10.0
+    bbox: tuple[float, float, float, float] = (-1.0, -1.0, -1.0, -1.0)
+
+
+def _parse_rows(path: Path, ncols: int, layout: str) -> list[TrackRow]:
+    rows: list[TrackRow] = []
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) != ncols:
+            raise UserError(
+                f"{path}:{lineno}: {len(parts)} columns, expected {ncols} ({layout} format)"
+            )
+        rows.append(_row_from_parts(path, lineno, parts, layout))
+    return rows
+
+
+def _row_from_parts(path: Path, lineno: int, parts: list[str], layout: str) -> TrackRow:
+    try:
+        if layout == "trk_withid":  # type -1 -1 alpha x1 y1 x2 y2 h w l x y z ry score id
+            frame, tid, typ, rest = -1, int(float(parts[15])), parts[0], parts[3:15]
+        else:  # frame id type trunc occ alpha x1 y1 x2 y2 h w l x y z ry [score]
+            frame, tid, typ, rest = int(parts[0]), int(parts[1]), parts[2], parts[5:17]
+        v = [float(s) for s in rest]
+        score = float(parts[17]) if layout == "data_0" else (
+            float(parts[14]) if layout == "trk_withid" else math.inf
+        )
+    except ValueError:
+        raise UserError(f"{path}:{lineno}: non-numeric value in a {layout} row") from None
+    alpha, x1, y1, x2, y2, h, w, l, x, y, z, ry = v
+    if typ != "DontCare" and not all(math.isfinite(a) for a in (h, w, l, x, y, z, ry)):
+        raise UserError(f"{path}:{lineno}: NaN or infinite box values")
+    return TrackRow(frame, tid, typ, h, w, l, x, y, z, ry, score, alpha, (x1, y1, x2, y2))
+
+
+def read_label_02(path: Path) -> list[TrackRow]:
+    """Read ground-truth tracking labels ``label_02/SSSS.txt`` (17 columns, no score)."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"label file not found: {path}")
+    return _parse_rows(path, 17, "label_02")
+
+
+def read_ab3dmot(path: Path, seq: int | None = None) -> list[TrackRow]:
+    """Read AB3DMOT results: a ``data_0/SSSS.txt`` file or a ``trk_withid_0/SSSS/`` folder.
+
+    Args:
+        path: the file, a ``data_0``-style folder holding ``SSSS.txt``, or a folder of per-frame
+            files (``FFFFFF.txt``) or a ``trk_withid_0``-style folder holding ``SSSS/``.
+        seq: sequence number, needed when ``path`` is a folder of sequences.
+    """
+    path = Path(path)
+    if path.is_dir() and seq is not None:
+        if (path / f"{seq:04d}.txt").is_file():
+            path = path / f"{seq:04d}.txt"
+        elif (path / f"{seq:04d}").is_dir():
+            path = path / f"{seq:04d}"
+    if path.is_file():
+        return _parse_rows(path, 18, "data_0")
+    if path.is_dir():
+        files = sorted(path.glob("[0-9]*.txt"))
+        if not files:
+            raise UserError(f"{path}: no sequence file or per-frame track files found")
+        rows: list[TrackRow] = []
+        for f in files:
+            for r in _parse_rows(f, 16, "trk_withid"):
+                rows.append(_with_frame(r, int(f.stem)))
+        return rows
+    raise UserError(f"track file or folder not found: {path}")
+
+
+def _with_frame(r: TrackRow, frame: int) -> TrackRow:
+    from dataclasses import replace
+
+    return replace(r, frame=frame)
+
+
+def read_tracks(path: Path, seq: int) -> list[TrackRow]:
+    """Read tracks from a label_02 file (17 cols) or AB3DMOT output (18 cols / folders)."""
+    path = Path(path)
+    if path.is_dir():
+        return read_ab3dmot(path, seq)
+    if not path.is_file():
+        raise UserError(f"track file or folder not found: {path}")
+    first = next((ln.split() for ln in path.read_text().splitlines() if ln.strip()), None)
+    if first is None:
+        return []
+    if len(first) == 17:
+        return read_label_02(path)
+    if len(first) == 18:
+        return read_ab3dmot(path)
+    raise UserError(
+        f"{path}: unknown track format ({len(first)} columns; expected 17 for KITTI labels or "
+        "18 for AB3DMOT results)"
+    )
+
+
+def read_object_label(path: Path) -> list[TrackRow]:
+    """Read an object-benchmark ``label_2/FFFFFF.txt`` (15 columns, optional score)."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"label file not found: {path}")
+    rows = []
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) not in (15, 16):
+            raise UserError(f"{path}:{lineno}: {len(parts)} columns, expected 15 or 16")
+        rows.append(_row_from_parts(path, lineno, ["0", "-1", *parts, "0"][:18], "data_0"))
+    return rows
+
+
+def format_track_line(r: TrackRow, with_score: bool) -> str:
+    """One row in label_02 (17 columns) or AB3DMOT data_0 (18 columns) layout."""
+    x1, y1, x2, y2 = r.bbox
+    s = (
+        f"{r.frame} {r.track_id} {r.type} 0 0 {r.alpha:.6f} {x1:.4f} {y1:.4f} {x2:.4f} {y2:.4f} "
+        f"{r.h:.6f} {r.w:.6f} {r.l:.6f} {r.x:.6f} {r.y:.6f} {r.z:.6f} {r.ry:.6f}"
+    )
+    return s + (f" {r.score:.4f}" if with_score else "")
+
+
+# ------------------------------------------------------------------------------------------- oxts
+def read_oxts_poses(path: Path) -> np.ndarray:
+    """Read ``oxts/SSSS.txt`` and return IMU poses in the first frame's local ENU frame.
+
+    Returns:
+        (F, 4, 4) float64, pose of the IMU at each frame (Mercator projection as in the devkit).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"oxts file not found: {path}")
+    rows = [ln.split() for ln in path.read_text().splitlines() if ln.strip()]
+    if not rows or any(len(r) != 30 for r in rows):
+        raise UserError(f"{path}: oxts rows must have 30 columns")
+    data = np.array(rows, dtype=np.float64)
+    er = 6378137.0
+    scale = math.cos(data[0, 0] * math.pi / 180.0)
+    poses = np.zeros((len(data), 4, 4))
+    for i, (lat, lon, alt, roll, pitch, yaw) in enumerate(data[:, :6]):
+        tx = scale * lon * math.pi * er / 180.0
+        ty = scale * er * math.log(math.tan((90.0 + lat) * math.pi / 360.0))
+        cx, sx, cy, sy = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+        cz, sz = math.cos(yaw), math.sin(yaw)
+        rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+        ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+        rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+        poses[i, :3, :3] = rz @ ry @ rx
+        poses[i, :3, 3] = (tx, ty, alt)
+        poses[i, 3, 3] = 1.0
+    return np.linalg.inv(poses[0]) @ poses

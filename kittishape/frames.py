@@ -1,0 +1,107 @@
+"""From a scan and a frame's boxes to normalised object frames (the network's input).
+
+For each box: the scan points inside the box enlarged by ``margin``, minus ground points, mapped
+into the normalised object frame (centre at the box centre, x along the heading, z up, scaled by
+1 / box diagonal) and resampled to ``n_points`` (fewer points are lifted by repeating random
+ones, as the paper does). The transform is kept, so every output can go back to the velodyne frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from kittishape.boxes import box_diagonal, object_to_velo, points_in_box, transform
+from kittishape.formats.kitti import Calib, TrackRow
+
+
+@dataclass(frozen=True)
+class CropConfig:
+    """How boxes are cut out of scans (metres unless stated)."""
+
+    n_points: int = 2048  # points per normalised frame
+    margin: float = 0.1  # box enlarged by this on every side
+    ground: float = 0.1  # drop points less than this above the box bottom (0: keep them)
+    min_points: int = 5  # fewer points in the crop: the frame is recorded but not completed
+
+
+@dataclass
+class NormalisedFrame:
+    """One tracked box in one frame, cropped and normalised.
+
+    Attributes:
+        points: (n_points, 3) float32 in the normalised object frame (empty if not ``ok``).
+        observed: (n, 3) float32, the crop's distinct points in the normalised frame.
+        obj_to_velo: (4, 4) float64, metric object frame → velodyne.
+        scale: box diagonal in metres (normalised = metric / scale).
+    """
+
+    tracklet: str
+    row: TrackRow
+    points: np.ndarray
+    observed: np.ndarray
+    obj_to_velo: np.ndarray
+    scale: float
+
+    @property
+    def frame(self) -> int:
+        return self.row.frame
+
+    @property
+    def n_observed(self) -> int:
+        return len(self.observed)
+
+    def to_velo(self, pts: np.ndarray) -> np.ndarray:
+        """(M, 3) normalised object frame → (M, 3) velodyne frame, float64."""
+        return transform(np.asarray(pts, np.float64) * self.scale, self.obj_to_velo)
+
+    def from_velo(self, pts: np.ndarray) -> np.ndarray:
+        """(M, 3) velodyne frame → (M, 3) normalised object frame, float64."""
+        return transform(np.asarray(pts, np.float64), np.linalg.inv(self.obj_to_velo)) / self.scale
+
+
+def resample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Resample (k, 3) points to exactly (n, 3): a random subset, or all plus random repeats."""
+    k = len(points)
+    if k >= n:
+        idx = rng.choice(k, n, replace=False)
+    else:
+        idx = np.concatenate([np.arange(k), rng.choice(k, n - k, replace=True)])
+    return points[idx]
+
+
+def crop_box(scan_xyz: np.ndarray, row: TrackRow, calib: Calib, cfg: CropConfig
+             ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Points of a scan inside one box, in the metric object frame.
+
+    Args:
+        scan_xyz: (N, 3) velodyne points, metres.
+
+    Returns:
+        (k, 3) float64 points in the metric object frame, the (4, 4) object → velodyne transform,
+        and the box diagonal in metres.
+    """
+    o2v = object_to_velo(row, calib)
+    diag = box_diagonal(row)
+    # cheap cylinder pre-filter in velodyne xy before the full transform
+    reach = diag / 2 + cfg.margin
+    d = scan_xyz[:, :2] - o2v[:2, 3]
+    near = scan_xyz[(d * d).sum(axis=1) <= reach * reach]
+    obj = transform(near.astype(np.float64), np.linalg.inv(o2v))
+    keep = points_in_box(obj, row.l, row.w, row.h, cfg.margin)
+    if cfg.ground > 0:
+        keep &= obj[:, 2] >= -row.h / 2 + cfg.ground
+    return obj[keep], o2v, diag
+
+
+def normalise_frame(scan_xyz: np.ndarray, row: TrackRow, calib: Calib, cfg: CropConfig,
+                    tracklet: str, rng: np.random.Generator) -> NormalisedFrame:
+    """Crop one box from a scan and normalise it (see module docstring)."""
+    obj, o2v, diag = crop_box(scan_xyz, row, calib, cfg)
+    observed = (obj / diag).astype(np.float32)
+    if len(observed) >= max(cfg.min_points, 1):
+        pts = resample(observed, cfg.n_points, rng)
+    else:
+        pts = np.zeros((0, 3), np.float32)
+    return NormalisedFrame(tracklet, row, pts, observed, o2v, diag)

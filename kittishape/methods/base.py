@@ -1,0 +1,58 @@
+"""The online completion interface every method implements.
+
+A method sees a tracklet's frames one at a time, in order, and returns a completed shape for each
+frame on its arrival. Per-tracklet memory lives in a state object owned by the caller, so frames
+of many tracklets can be completed in one batched call.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from kittishape.frames import NormalisedFrame
+
+
+@dataclass
+class Completion:
+    """A completed shape and the alignment the method applied.
+
+    Attributes:
+        points: (M, 3) float32 in the canonical normalised object frame (disturbance undone).
+        rotation: (3, 3) R and translation (3,) t with ``canonical = R · input + t``; identity
+            for methods that do not align.
+    """
+
+    points: np.ndarray
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def to_tracker_frame(self) -> np.ndarray:
+        """(M, 3) the output in the tracker box's normalised frame: R⁻¹ (points − t)."""
+        return (self.points.astype(np.float64) - self.translation) @ self.rotation
+
+
+class CompletionMethod(ABC):
+    """Base class: ``new_state`` per tracklet, ``step`` per batch of frames."""
+
+    name: str = "base"
+
+    def config(self) -> dict[str, Any]:
+        """Settings written beside the results (must identify the method's behaviour)."""
+        return {"method": self.name}
+
+    @abstractmethod
+    def new_state(self, seed: int) -> Any:
+        """Fresh memory for a tracklet; ``seed`` makes its random choices reproducible."""
+
+    @abstractmethod
+    def step(self, states: list[Any], frames: list[NormalisedFrame]) -> list[Completion]:
+        """Complete one frame of each of ``len(frames)`` tracklets, updating their states.
+
+        Args:
+            states: one state per frame (each from :meth:`new_state`), updated in place.
+            frames: the next frame of each tracklet (``frame.points`` is (N, 3)).
+        """

@@ -1,0 +1,20 @@
+"""``raw``: the frame's own normalised points, no completion (the floor every method must beat)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from kittishape.frames import NormalisedFrame
+from kittishape.methods.base import Completion, CompletionMethod
+
+
+class RawMethod(CompletionMethod):
+    """Returns each frame's resampled crop unchanged."""
+
+    name = "raw"
+
+    def new_state(self, seed: int) -> None:
+        return None
+
+    def step(self, states: list[Any], frames: list[NormalisedFrame]) -> list[Completion]:
+        return [Completion(points=f.points.copy()) for f in frames]
