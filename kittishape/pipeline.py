@@ -323,7 +323,7 @@ def _json_num(v: Any) -> Any:
 def _ranges(frames: list[int]) -> str:
     """[0,1,2,5,7,8] → '0–2, 5, 7–8'."""
     out, start = [], frames[0]
-    for a, b in zip(frames, frames[1:] + [None]):
+    for a, b in zip(frames, [*frames[1:], None]):
         if b != a + 1:
             out.append(f"{start}" if start == a else f"{start}–{a}")
             start = b

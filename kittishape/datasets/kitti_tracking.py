@@ -109,6 +109,6 @@ class KittiTrackingSequence:
         return np.einsum("ij,fjk,kl->fil", t_iv, imu, t_vi)
 
     def ground_truth_shape(self, track_id: int) -> np.ndarray | None:
-        """(2048, 3) ground-truth complete shape in the metric object frame (simulated data only)."""
+        """(2048, 3) true complete shape, metric object frame (simulated data only)."""
         p = self.shapes_dir / f"{track_id:04d}.npy"
         return np.load(p) if p.is_file() else None

@@ -184,12 +184,12 @@ def _parse_rows(path: Path, ncols: int, layout: str) -> list[TrackRow]:
 def _row_from_parts(path: Path, lineno: int, parts: list[str], layout: str) -> TrackRow:
     try:
         if layout == "trk_withid":  # type -1 -1 alpha x1 y1 x2 y2 h w l x y z ry score id
-            frame, tid, typ, rest = -1, int(float(parts[15])), parts[0], parts[3:15]
+            frame, tid, typ, rest = -1, int(float(parts[16])), parts[0], parts[3:15]
         else:  # frame id type trunc occ alpha x1 y1 x2 y2 h w l x y z ry [score]
             frame, tid, typ, rest = int(parts[0]), int(parts[1]), parts[2], parts[5:17]
         v = [float(s) for s in rest]
         score = float(parts[17]) if layout == "data_0" else (
-            float(parts[14]) if layout == "trk_withid" else math.inf
+            float(parts[15]) if layout == "trk_withid" else math.inf
         )
     except ValueError:
         raise UserError(f"{path}:{lineno}: non-numeric value in a {layout} row") from None
@@ -229,7 +229,7 @@ def read_ab3dmot(path: Path, seq: int | None = None) -> list[TrackRow]:
             raise UserError(f"{path}: no sequence file or per-frame track files found")
         rows: list[TrackRow] = []
         for f in files:
-            for r in _parse_rows(f, 16, "trk_withid"):
+            for r in _parse_rows(f, 17, "trk_withid"):
                 rows.append(_with_frame(r, int(f.stem)))
         return rows
     raise UserError(f"track file or folder not found: {path}")

@@ -1,0 +1,83 @@
+"""KITTI readers on real files and on broken ones."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from kittishape.errors import UserError
+from kittishape.formats.kitti import (
+    read_ab3dmot,
+    read_calib,
+    read_label_02,
+    read_tracks,
+    read_velodyne,
+)
+from tests.conftest import AB3DMOT, TRACKING, need
+
+
+def test_both_calib_styles_give_the_same_transform():
+    devkit = read_calib(need(TRACKING / "training" / "calib" / "0012.txt"))
+    obj = read_calib(need(TRACKING / "training" / "calib_ab3dmot_keys" / "0012.txt"))
+    np.testing.assert_array_equal(devkit.velo_to_rect, obj.velo_to_rect)
+    np.testing.assert_array_equal(devkit.Tr_imu_velo, obj.Tr_imu_velo)
+    # the composition maps velodyne forward (x) to camera forward (z), nearly exactly
+    fwd = devkit.velo_to_rect[:3, :3] @ [1, 0, 0]
+    assert fwd[2] > 0.999
+    np.testing.assert_allclose(devkit.rect_to_velo @ devkit.velo_to_rect, np.eye(4), atol=1e-12)
+
+
+def test_real_velodyne_scan_shape():
+    scan = read_velodyne(need(TRACKING / "training" / "velodyne" / "0012" / "000000.bin"))
+    assert scan.shape[1] == 4 and 100_000 < len(scan) < 130_000
+    assert np.linalg.norm(scan[:, :3], axis=1).max() <= 81.0
+
+
+def test_velodyne_size_not_multiple_of_16(tmp_path):
+    p = tmp_path / "000000.bin"
+    p.write_bytes(b"\0" * 20)
+    with pytest.raises(UserError, match="not a multiple of 16"):
+        read_velodyne(p)
+
+
+def test_label_02_and_ab3dmot_formats():
+    gt = read_label_02(need(TRACKING / "training" / "label_02" / "0012.txt"))
+    cars = [r for r in gt if r.type == "Car" and r.track_id == 1]
+    assert cars[0].frame == 0 and math.isinf(cars[0].score)
+    assert cars[0].l == pytest.approx(4.311152)
+    trk = read_ab3dmot(need(AB3DMOT / "data_0"), seq=12)
+    assert {r.track_id for r in trk} >= {1953, 1954, 1966}
+    r0 = next(r for r in trk if r.track_id == 1953 and r.frame == 0)
+    assert r0.score == pytest.approx(12.7438) and r0.z == pytest.approx(30.8234)
+
+
+def test_trk_withid_folder_matches_data_0():
+    per_frame = read_ab3dmot(need(AB3DMOT / "trk_withid_0"), seq=12)
+    data0 = read_tracks(AB3DMOT / "data_0" / "0012.txt", 12)
+    key = {(r.frame, r.track_id): r for r in data0}
+    assert len(per_frame) > 50
+    for r in per_frame:
+        d = key[(r.frame, r.track_id)]
+        assert (r.x, r.y, r.z, r.ry, r.score) == pytest.approx((d.x, d.y, d.z, d.ry, d.score))
+
+
+@pytest.mark.parametrize(("text", "match"), [
+    ("0 1 Car 0 0 0 1 1 2 2 1.5 1.6 4 1 1 10\n", "unknown track format"),
+    ("0 1 Car 0 0 0 1 1 2 2 1.5 1.6 4 1 1 10 0.1 5\n0 2 Car 0 0\n", "5 columns, expected 18"),
+    ("0 1 Car 0 0 0 1 1 2 2 1.5 nan 4 1 1 10 0.1 5\n", "NaN"),
+    ("0 1 Car 0 0 0 1 1 2 2 1.5 x 4 1 1 10 0.1\n", "non-numeric"),
+])
+def test_bad_track_files(tmp_path, text, match):
+    p = tmp_path / "0001.txt"
+    p.write_text(text)
+    with pytest.raises(UserError, match=match):
+        read_tracks(p, 1)
+
+
+def test_calib_missing_key(tmp_path):
+    p = tmp_path / "0000.txt"
+    p.write_text("P2: 1 0 0 0 0 1 0 0 0 0 1 0\nR_rect 1 0 0 0 1 0 0 0 1\n")
+    with pytest.raises(UserError, match="Tr_velo_cam"):
+        read_calib(p)
