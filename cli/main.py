@@ -187,6 +187,30 @@ def _run_name(rd: Path, seq_dirs: list[Path], taken: dict) -> str:
     return name
 
 
+@cli.command()
+@click.option("--seq", type=int, required=True, help="Sequence number to write (17 -> 0017).")
+@click.option("--out", "root", type=click.Path(path_type=Path), required=True,
+              help="KITTI root to write (ROOT/training/...).")
+@click.option("--frames", "n_frames", type=click.IntRange(1), default=40, show_default=True)
+@click.option("--cars", type=click.IntRange(0), default=6, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--overwrite", is_flag=True, help="Replace an existing sequence of that number.")
+@click.option("--quiet", "-q", is_flag=True)
+def simulate(seq, root, n_frames, cars, seed, overwrite, quiet) -> None:
+    """Simulate a KITTI tracking sequence: HDL-64E scans of procedural cars, calib, ground-truth
+    labels, AB3DMOT-like tracker output and the true complete shape of every track."""
+    from kittishape.sim.sequence import simulate_sequence
+
+    if (root / "training" / "velodyne" / f"{seq:04d}").exists() and not overwrite:
+        raise UserError(f"{root}: sequence {seq:04d} exists: pass --overwrite")
+    with click.progressbar(length=n_frames, label=f"simulating {seq:04d}", file=sys.stderr,
+                           hidden=quiet) as bar:
+        rep = simulate_sequence(root, seq, n_frames, cars, seed, progress=lambda _f: bar.update(1))
+    click.echo(f"{rep.frames} scans, {rep.cars} cars, {rep.points_per_scan:.0f} points/scan, "
+               f"{rep.gt_rows} labels, {rep.tracker_rows} tracker rows in {rep.seconds:.1f} s "
+               f"({rep.frames / rep.seconds:.1f} scans/s) -> {root / 'training'}")
+
+
 def main() -> None:
     cli(prog_name="kittishape")
 
