@@ -211,6 +211,74 @@ def simulate(seq, root, n_frames, cars, seed, overwrite, quiet) -> None:
                f"({rep.frames / rep.seconds:.1f} scans/s) -> {root / 'training'}")
 
 
+@cli.command("make-data")
+@click.option("--out", type=click.Path(path_type=Path), default=Path("data_cache/simcars"),
+              show_default=True, help="Dataset folder (shards per split).")
+@click.option("--train", "n_train", type=click.IntRange(0), default=2048, show_default=True)
+@click.option("--val", "n_val", type=click.IntRange(0), default=128, show_default=True)
+@click.option("--test", "n_test", type=click.IntRange(0), default=256, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--workers", type=click.IntRange(1), default=os.cpu_count() or 1, show_default=True)
+@click.option("--dense", is_flag=True, help="Also store 16384-point ground truth.")
+@click.option("--quiet", "-q", is_flag=True)
+def make_data(out, n_train, n_val, n_test, seed, workers, dense, quiet) -> None:
+    """Generate the simulated training data: procedural cars, 16 lidar-like and 16 depth-view
+    partials each, 2048-point ground truth; sharded, resumable (existing shards are kept)."""
+    import time
+
+    from kittishape.datasets.simcars import SHARD, write_split
+
+    t0 = time.perf_counter()
+    total = 0
+    for split, n in (("train", n_train), ("val", n_val), ("test", n_test)):
+        shards = (n + SHARD - 1) // SHARD
+        with click.progressbar(length=shards, label=f"{split:5s}", file=sys.stderr,
+                               hidden=quiet) as bar:
+            made = write_split(out, split, n, seed, workers, dense, progress=lambda: bar.update(1))
+        total += min(made * SHARD, n)
+    dt = time.perf_counter() - t0
+    rate = f", {total / dt:.2f} shapes/s" if total else ""
+    click.echo(f"{total} shape(s) generated in {dt:.1f} s{rate} -> {out}")
+
+
+@cli.command()
+@click.option("--stage", type=click.IntRange(1, 3), required=True,
+              help="1: alignment + completion; 2: refinement (stage 1 frozen); 3: whole "
+                   "pipeline on 3-frame sequences.")
+@click.option("--data", type=click.Path(path_type=Path), default=Path("data_cache/simcars"),
+              show_default=True, help="Dataset from kittishape make-data.")
+@click.option("--run", "run_dir", type=click.Path(path_type=Path), default=Path("runs/train"),
+              show_default=True, help="Run folder: checkpoints, loss.csv, stageK.safetensors.")
+@click.option("--steps", type=click.IntRange(1), required=True)
+@click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True)
+@click.option("--lr", type=float, default=1e-3, show_default=True)
+@click.option("--preset", type=click.Choice(["cpu", "paper", "tiny"]), default="cpu",
+              show_default=True, help="Layer widths (stage 1 only; later stages inherit).")
+@click.option("--kind", type=click.Choice(["mix", "lidar", "depth"]), default="mix",
+              show_default=True, help="Partial views to train on.")
+@click.option("--init", type=click.Path(path_type=Path), default=None,
+              help="Weights to start from [default for stages 2, 3: the previous stage's].")
+@click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--quiet", "-q", is_flag=True)
+def train(stage, data, run_dir, steps, batch_size, lr, preset, kind, init, device, seed, quiet
+          ) -> None:
+    """Train one stage of the temporal completion network (resumes from RUN/stageK.ckpt)."""
+    from kittishape.train import TrainConfig
+    from kittishape.train import train as run_train
+
+    if init is None and stage > 1:
+        init = run_dir / f"stage{stage - 1}.safetensors"
+        if not init.is_file():
+            raise UserError(f"stage {stage} starts from {init}: train stage {stage - 1} first "
+                            "or pass --init")
+    out = run_train(TrainConfig(data=str(data), run=str(run_dir), stage=stage, steps=steps,
+                                batch_size=batch_size, lr=lr, preset=preset, kind=kind,
+                                seed=seed, init=str(init) if init else None, device=device),
+                    quiet=quiet)
+    click.echo(f"stage {stage} weights -> {out}")
+
+
 def main() -> None:
     cli(prog_name="kittishape")
 

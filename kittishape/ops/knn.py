@@ -6,9 +6,17 @@ import torch
 
 
 def _sq_dists(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    # |a|² + |b|² − 2ab, clamped: the expansion is fast but can dip below zero by rounding
-    d = (a * a).sum(-1, keepdim=True) + (b * b).sum(-1).unsqueeze(-2) - 2 * a @ b.transpose(-1, -2)
-    return d.clamp_min_(0.0)
+    """(B, N, 3), (B, M, 3) → (B, N, M) squared distances in one matmul.
+
+    [a, |a|², 1] · [−2b, 1, |b|²] = |a|² − 2ab + |b|²: a single output pass instead of three
+    full-size temporaries (the matrix is memory-bound at 2048²); clamped, as rounding can dip
+    below zero.
+    """
+    one_a = torch.ones_like(a[..., :1])
+    one_b = torch.ones_like(b[..., :1])
+    aa = torch.cat([a, (a * a).sum(-1, keepdim=True), one_a], dim=-1)
+    bb = torch.cat([-2.0 * b, one_b, (b * b).sum(-1, keepdim=True)], dim=-1)
+    return (aa @ bb.transpose(-1, -2)).clamp_min_(0.0)
 
 
 def nn_sq_dist(a: torch.Tensor, b: torch.Tensor, chunk: int = 4096) -> torch.Tensor:

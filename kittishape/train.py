@@ -1,0 +1,221 @@
+"""Three-stage training of the temporal completion network (the paper's schedule).
+
+1. ``stage 1``: alignment + completion (T-Nets, encoders, GRU, decoder) on single frames;
+   loss α·L_emd + L_huber + β·CD(P_r, gt) + λ_f·‖I − AAᵀ‖².
+2. ``stage 2``: the refinement network on single frames, stage 1 frozen; β·CD(P_f, gt) + γ·L_lap.
+3. ``stage 3``: the whole pipeline on 3-frame sequences (BPTT through the GRU, sliding window),
+   every per-frame term plus β_t·CD between consecutive outputs.
+
+Checkpoints (``RUN/stageK.ckpt``) make every stage resumable; the loss log is ``RUN/loss.csv``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from kittishape.datasets.simcars import SimCarsDataset
+from kittishape.loss import chamfer_distance, emd_corresponding, laplacian_loss, translation_huber
+from kittishape.model.config import PRESETS, ModelConfig
+from kittishape.model.io import save_weights
+from kittishape.model.network import TemporalCompletionNet
+from kittishape.model.tnet import orthogonality_penalty
+from kittishape.ops.fps import gather_points
+
+
+@dataclass
+class LossWeights:
+    """α, β, γ of the paper's overall loss, plus the feature-transform and temporal terms."""
+
+    alpha: float = 1.0  # EMD (3 for resolution 0, 1 for the others, inside L_emd)
+    beta: float = 100.0  # CD on P_r and P_f
+    gamma: float = 1000.0  # scale-dependent Laplacian
+    feat_reg: float = 1e-3  # PointNet's ‖I − AAᵀ‖² on the feature T-Nets
+    temporal: float = 50.0  # CD between consecutive frames' outputs (stage 3)
+    emd_res_weights: tuple[float, ...] = (3.0, 1.0, 1.0)
+    huber_delta: float = 2.0
+
+
+@dataclass
+class TrainConfig:
+    data: str
+    run: str
+    stage: int
+    steps: int
+    batch_size: int = 8
+    lr: float = 1e-3
+    preset: str = "cpu"
+    kind: str = "mix"
+    seed: int = 0
+    init: str | None = None  # weights of the previous stage
+    ckpt_every: int = 50
+    log_every: int = 10
+    device: str = "auto"
+
+
+def frame_losses(net: TemporalCompletionNet, out, batch: dict, t: int, w: LossWeights,
+                 stage: int) -> dict[str, torch.Tensor]:
+    """Per-frame loss terms (each a scalar) for frame ``t`` of a batch."""
+    terms: dict[str, torch.Tensor] = {}
+    gt = batch["gt"]
+    if stage in (1, 3):
+        aligned_gt = batch["aligned"][:, t]
+        emd = 0.0
+        for i, (idx, a) in enumerate(zip(out.enc.idx, out.enc.aligned)):
+            emd = emd + w.emd_res_weights[i] * emd_corresponding(
+                a, gather_points(aligned_gt, idx)).mean()
+        terms["emd"] = w.alpha * emd
+        terms["huber"] = sum(translation_huber(tr, batch["trans"][:, t], w.huber_delta).mean()
+                             for tr in out.enc.trans)
+        terms["cd_r"] = w.beta * chamfer_distance(out.coarse, gt).mean()
+        terms["feat_reg"] = w.feat_reg * sum(orthogonality_penalty(m).mean()
+                                             for m in out.enc.feat_transforms)
+    if stage in (2, 3):
+        terms["cd_f"] = w.beta * chamfer_distance(out.final, gt).mean()
+        terms["lap"] = w.gamma * laplacian_loss(out.final, out.p_in.detach(), out.graph).mean()
+    return terms
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = False) -> Path:
+    """Run (or resume) one stage; returns the path of the stage's weights file."""
+    torch.manual_seed(cfg.seed)
+    run = Path(cfg.run)
+    run.mkdir(parents=True, exist_ok=True)
+    dev = _device(cfg.device)
+    ckpt_path = run / f"stage{cfg.stage}.ckpt"
+    out_path = run / f"stage{cfg.stage}.safetensors"
+    if cfg.init:
+        from kittishape.model.io import load_weights
+
+        net, _ = load_weights(Path(cfg.init), device=str(dev))
+        net.train()
+    else:
+        net = TemporalCompletionNet(PRESETS[cfg.preset] if cfg.preset in PRESETS
+                                    else ModelConfig()).to(dev)
+    if cfg.stage == 2:  # stage 1 frozen: only the refiner learns
+        for name, p in net.named_parameters():
+            p.requires_grad = name.startswith("refiner.")
+    params = [p for p in net.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s / max(cfg.steps, 1), 1.0))) * 0.95
+        + 0.05)
+    step, elapsed = 0, 0.0
+    if ckpt_path.is_file():
+        ck = torch.load(ckpt_path, map_location=dev, weights_only=False)
+        net.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        sched.load_state_dict(ck["sched"])
+        step, elapsed = ck["step"], ck.get("elapsed", 0.0)
+        if not quiet:
+            print(f"resuming stage {cfg.stage} at step {step}", file=sys.stderr)
+    n_frames = 3 if cfg.stage == 3 else 1
+    ds = SimCarsDataset(Path(cfg.data), "train", n_frames=n_frames,
+                        n_points=net.cfg.n_points, kind=cfg.kind, seed=cfg.seed)
+    log_path = run / "loss.csv"
+    new_log = not log_path.is_file()
+    log = open(log_path, "a", newline="")  # noqa: SIM115 - kept open for the whole run
+    writer = csv.writer(log)
+    if new_log:
+        writer.writerow(["stage", "step", "loss", "emd", "huber", "cd_r", "cd_f", "lap",
+                         "temporal", "lr", "seconds"])
+    rng = np.random.default_rng([cfg.seed, step])
+    batches = None
+    t_start = time.perf_counter() - elapsed
+    while step < cfg.steps:
+        if batches is None:
+            ds.epoch = step
+            batches = ds.iter_batches(cfg.batch_size, shuffle=True, rng=rng)
+        try:
+            batch = next(batches)
+        except StopIteration:
+            batches = None
+            continue
+        batch = {k: v.to(dev) for k, v in batch.items()}
+        terms = _sequence_loss(net, batch, n_frames, weights, cfg.stage)
+        loss = sum(terms.values())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 10.0)
+        opt.step()
+        sched.step()
+        step += 1
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            el = time.perf_counter() - t_start
+            row = [cfg.stage, step, float(loss)] + [
+                float(terms[k]) if k in terms else "" for k in
+                ("emd", "huber", "cd_r", "cd_f", "lap", "temporal")] + [sched.get_last_lr()[0],
+                                                                        round(el, 1)]
+            writer.writerow(row)
+            log.flush()
+            if not quiet:
+                print(f"stage {cfg.stage} step {step}/{cfg.steps} loss {float(loss):.4f} "
+                      + " ".join(f"{k} {float(v):.4f}" for k, v in terms.items())
+                      + f" [{el:.0f} s]", file=sys.stderr)
+        if step % cfg.ckpt_every == 0 or step == cfg.steps:
+            _checkpoint(ckpt_path, net, opt, sched, step, time.perf_counter() - t_start)
+            save_weights(net, out_path, _info(cfg, weights, step, time.perf_counter() - t_start,
+                                              dev))
+    log.close()
+    return out_path
+
+
+def _sequence_loss(net, batch, n_frames, w: LossWeights, stage: int) -> dict[str, torch.Tensor]:
+    hidden, past = None, []
+    totals: dict[str, torch.Tensor] = {}
+    prev = None
+    refine = stage >= 2
+    for t in range(n_frames):
+        past_t = torch.stack(past[-(net.cfg.window - 1):], 1) if past else None
+        valid = None
+        if past_t is not None and past_t.shape[1] < net.cfg.window - 1:
+            pad = net.cfg.window - 1 - past_t.shape[1]
+            past_t = torch.cat([past_t[:, :1].expand(-1, pad, -1, -1), past_t], 1)
+        out = net(batch["partial"][:, t], hidden, past_t, valid, refine=refine)
+        for k, v in frame_losses(net, out, batch, t, w, stage).items():
+            totals[k] = totals.get(k, 0.0) + v / n_frames
+        if stage == 3 and prev is not None:
+            tc = chamfer_distance(out.final, prev).mean() * w.temporal / (n_frames - 1)
+            totals["temporal"] = totals.get("temporal", 0.0) + tc
+        prev = out.final
+        hidden = out.hidden
+        cur = gather_points(out.enc.aligned[0], out.enc.fps_order[:, : net.cfg.n_fe])
+        past.append(cur.detach())
+    return totals
+
+
+def _checkpoint(path: Path, net, opt, sched, step: int, elapsed: float) -> None:
+    import io
+
+    from kittishape.formats.atomic import atomic_write_bytes
+
+    buf = io.BytesIO()
+    torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                "step": step, "elapsed": elapsed}, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _info(cfg: TrainConfig, w: LossWeights, step: int, seconds: float, dev) -> dict:
+    hw = torch.cuda.get_device_name(0) if dev.type == "cuda" else (
+        f"CPU ({torch.get_num_threads()} threads)")
+    return {"stage": cfg.stage, "steps": step, "train_config": asdict(cfg),
+            "loss_weights": asdict(w), "seconds": round(seconds, 1), "hardware": hw,
+            "date": time.strftime("%Y-%m-%d"), "torch": torch.__version__}
+
+
+def write_info(path: Path, info: dict) -> None:
+    Path(path).write_text(json.dumps(info, indent=2))
