@@ -279,6 +279,178 @@ def train(stage, data, run_dir, steps, batch_size, lr, preset, kind, init, devic
     click.echo(f"stage {stage} weights -> {out}")
 
 
+@cli.command()
+@click.option("--data", type=click.Path(path_type=Path), default=Path("data_cache/simcars"),
+              show_default=True)
+@click.option("--weights", type=click.Path(path_type=Path), default=None,
+              help="[default: the shipped weights]")
+@click.option("--out", type=click.Path(path_type=Path), default=Path("results/evaluate"),
+              show_default=True, help="Folder for the CSV tables and the PNG plot.")
+@click.option("--shapes", type=click.IntRange(1), default=64, show_default=True,
+              help="Held-out test shapes used.")
+@click.option("--draws", type=click.IntRange(1), default=10, show_default=True,
+              help="Disturbance draws averaged (the paper: 10).")
+@click.option("--frames", type=click.IntRange(1, 16), default=10, show_default=True)
+@click.option("--kind", type=click.Choice(["lidar", "depth"]), default="lidar",
+              show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--quiet", "-q", is_flag=True)
+def evaluate(data, weights, out, shapes, draws, frames, kind, seed, quiet) -> None:
+    """Evaluate the network on held-out simulated cars: per-frame and temporal CD, refinement
+    and temporal ablations, alignment, input counts, and the raw / accumulate baselines."""
+    from kittishape.evaluate import EvalConfig, format_tables, write_results
+    from kittishape.evaluate import evaluate as run_eval
+
+    tables = run_eval(EvalConfig(data=str(data), weights=str(weights) if weights else None,
+                                 shapes=shapes, draws=draws, frames=frames, kind=kind,
+                                 seed=seed), quiet=quiet)
+    paths = write_results(tables, out)
+    click.echo(format_tables(tables))
+    click.echo(f"tables and plot -> {paths[0].parent}")
+
+
+@cli.command()
+@click.option("--weights", type=click.Path(path_type=Path), default=None,
+              help="[default: the shipped weights]")
+@click.option("--preset", type=click.Choice(["cpu", "paper", "tiny"]), default=None,
+              help="Benchmark an untrained network of this preset instead of weights.")
+@click.option("--root", type=click.Path(path_type=Path), default=None,
+              help="KITTI tracking root for the reading + cropping benchmark.")
+@click.option("--seq", type=int, default=12, show_default=True)
+@click.option("--tracks", type=click.Path(path_type=Path), default=None,
+              help="AB3DMOT results for the cropping benchmark.")
+@click.option("--batches", default="1,8,32", show_default=True)
+def benchmark(weights, preset, root, seq, tracks, batches) -> None:
+    """Print ms/object (fp32, bf16; batch 1, 8, 32), FLOPs, the FLOP floor, and with --root the
+    reading + cropping time per scan."""
+    import pandas as pd
+
+    from kittishape.bench import bench_crop, bench_model
+
+    torch_net = _load_net(weights, preset)
+    counts = torch_net.parameter_count()
+    click.echo("parameters: " + ", ".join(f"{k} {v:,}" for k, v in counts.items()))
+    rows = bench_model(torch_net, tuple(int(b) for b in batches.split(",")))
+    click.echo(pd.DataFrame(rows).to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+    if root is not None:
+        r = bench_crop(root, seq, tracks if tracks else root / "training" / "tracker" / "data_0")
+        click.echo(f"read + crop: {r['read_crop_ms_per_scan']:.1f} ms/scan (read "
+                   f"{r['read_ms_per_scan']:.1f}, crop {r['crop_ms_per_scan']:.1f}; "
+                   f"{r['boxes']} boxes in {r['scans']} scans)")
+
+
+@cli.command("model-info")
+@click.option("--weights", type=click.Path(path_type=Path), default=None)
+@click.option("--preset", type=click.Choice(["cpu", "paper", "tiny"]), default=None)
+def model_info(weights, preset) -> None:
+    """Print the network's config, parameter count per part and FLOPs per object."""
+    import json
+
+    from kittishape.bench import model_flops
+
+    net = _load_net(weights, preset)
+    click.echo(json.dumps(net.cfg.to_dict(), indent=1))
+    for k, v in net.parameter_count().items():
+        click.echo(f"{k:32s} {v:>12,}")
+    click.echo(f"{'GFLOP per object (one online step)':32s} {model_flops(net) / 1e9:12.2f}")
+
+
+def _load_net(weights, preset):
+    if preset is not None:
+        from kittishape.model.config import PRESETS
+        from kittishape.model.network import TemporalCompletionNet
+
+        return TemporalCompletionNet(PRESETS[preset]).eval()
+    from kittishape.methods.temporal import default_weights
+    from kittishape.model.io import load_weights
+
+    return load_weights(weights or default_weights())[0]
+
+
+@cli.command("sim-report")
+@click.option("--real-root", type=click.Path(path_type=Path), required=True,
+              help="Real KITTI tracking root (e.g. ../shared/data/kitti/tracking).")
+@click.option("--real-seq", type=int, default=12, show_default=True)
+@click.option("--real-tracks", type=click.Path(path_type=Path), default=None,
+              help="Real AB3DMOT results (data_0 folder) for the tracker-error comparison.")
+@click.option("--real-frames", type=int, default=30, show_default=True)
+@click.option("--object-root", type=click.Path(path_type=Path), default=None,
+              help="KITTI object training folder (velodyne/, calib/, label_2/).")
+@click.option("--sim-root", type=click.Path(path_type=Path), default=None,
+              help="Simulated root [default: the embedded sequences].")
+@click.option("--sim-seq", type=int, default=17, show_default=True)
+def sim_report(real_root, real_seq, real_tracks, real_frames, object_root, sim_root, sim_seq
+               ) -> None:
+    """Realism of the simulator: points per car box vs distance, and tracker errors, for a
+    simulated sequence next to real KITTI."""
+    from kittishape.datasets.kitti_tracking import KittiTrackingSequence
+    from kittishape.sim.embedded import embedded_root
+    from kittishape.sim.report import (
+        box_points_object,
+        box_points_sequence,
+        by_distance,
+        tracker_errors,
+    )
+
+    sim_root = sim_root or embedded_root(sim_seq)
+    tables = {f"real {real_seq:04d}": box_points_sequence(real_root, real_seq, real_frames)}
+    if object_root is not None:
+        tables["real object"] = box_points_object(object_root)
+    tables[f"sim {sim_seq:04d}"] = box_points_sequence(sim_root, sim_seq)
+    click.echo("Points per Car box (no margin) by distance [m]: median, number of boxes")
+    click.echo(by_distance(tables).to_string(float_format=lambda v: f"{v:.0f}"))
+    rs = KittiTrackingSequence(real_root, "training", real_seq)
+    ss = KittiTrackingSequence(sim_root, "training", sim_seq)
+    rows = {}
+    if real_tracks is not None:
+        gt = [r for r in rs.tracks("gt") if r.frame < real_frames]
+        rows[f"real {real_seq:04d} AB3DMOT"] = tracker_errors(
+            gt, [r for r in rs.tracks(real_tracks) if r.frame < real_frames])
+    rows[f"sim {sim_seq:04d} tracker"] = tracker_errors(ss.tracks("gt"), ss.tracks(None))
+    import pandas as pd
+
+    click.echo("\nTracker error vs ground truth (tracks with mean score >= 3.24)")
+    click.echo(pd.DataFrame(rows).T.to_string(float_format=lambda v: f"{v:.3f}"))
+
+
+@cli.command("sim-dims")
+@click.argument("label_dir", type=click.Path(path_type=Path, exists=True, file_okay=False))
+def sim_dims(label_dir) -> None:
+    """Fit the car dimension distribution to a KITTI label_02 folder (the simulator's source)."""
+    from kittishape.sim.dims import fit_kitti_dims
+
+    fit = fit_kitti_dims(label_dir)
+    click.echo(f"{fit['tracks']} Car tracks; per-track mean h w l [m]")
+    for k in ("mean", "std", "p01", "p99"):
+        click.echo(f"  {k:5s} " + " ".join(f"{v:.4f}" for v in fit[k]))
+    click.echo("  corr  " + " | ".join(" ".join(f"{v:.3f}" for v in row) for row in fit["corr"]))
+
+
+@cli.command()
+@click.option("--out", type=click.Path(path_type=Path), default=Path("docs/gallery.png"),
+              show_default=True)
+@click.option("--count", type=click.IntRange(1), default=36, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+def gallery(out, count, seed) -> None:
+    """Render a gallery PNG of generated cars (3/4 views, wheels dark, mirrors red)."""
+    import numpy as np
+
+    from kittishape.render import render_mesh, tile, write_png
+    from kittishape.sim.shapes import generate_car
+
+    palette = np.array([[0.55, 0.62, 0.75], [0.15, 0.15, 0.15], [0.8, 0.3, 0.3]])
+    images, styles = [], []
+    for k in range(count):
+        car = generate_car(seed + k)
+        images.append(render_mesh(car.vertices, car.triangles, colors=palette[car.part]))
+        styles.append(car.style)
+    write_png(out, tile(images, 6))
+    from collections import Counter
+
+    click.echo(f"{count} cars -> {out}: " + ", ".join(f"{k} {v}" for k, v in
+                                                      sorted(Counter(styles).items())))
+
+
 def main() -> None:
     cli(prog_name="kittishape")
 

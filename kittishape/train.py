@@ -128,7 +128,7 @@ def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = 
                         n_points=net.cfg.n_points, kind=cfg.kind, seed=cfg.seed)
     log_path = run / "loss.csv"
     new_log = not log_path.is_file()
-    log = open(log_path, "a", newline="")  # noqa: SIM115 - kept open for the whole run
+    log = open(log_path, "a", newline="")
     writer = csv.writer(log)
     if new_log:
         writer.writerow(["stage", "step", "loss", "emd", "huber", "cd_r", "cd_f", "lap",

@@ -5,8 +5,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import torch
-
 from kittishape.errors import UserError
 from kittishape.model.config import ModelConfig
 from kittishape.model.network import TemporalCompletionNet
@@ -38,7 +36,7 @@ def load_weights(path: Path, device: str = "cpu") -> tuple[TemporalCompletionNet
     try:
         with safe_open(str(path), framework="pt", device=device) as f:
             meta = f.metadata() or {}
-            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 - safe_open API
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
     except Exception as e:  # safetensors raises its own error types for corrupt headers
         raise UserError(f"{path}: not a readable safetensors file ({e})") from None
     if meta.get("format") != FORMAT:

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-import torch
+import itertools
+
 from torch import nn
 
 
@@ -15,7 +16,7 @@ class PointMLP(nn.Sequential):
 
     def __init__(self, widths: tuple[int, ...] | list[int], last_act: bool = True) -> None:
         layers: list[nn.Module] = []
-        for i, (a, b) in enumerate(zip(widths[:-1], widths[1:])):
+        for i, (a, b) in enumerate(itertools.pairwise(widths)):
             layers.append(nn.Linear(a, b))
             if last_act or i < len(widths) - 2:
                 layers.append(nn.LayerNorm(b))

@@ -10,6 +10,8 @@ deformation: ``P_f = P_in + GCN(f_refine, A)``.
 
 from __future__ import annotations
 
+import itertools
+
 import torch
 from torch import nn
 
@@ -71,7 +73,7 @@ class Refiner(nn.Module):
         self.mlp = PointMLP((2 * c_fe + 4, *cfg.refine_widths))
         self.se = SqueezeExcitation(cfg.refine_widths[-1], cfg.se_reduction)
         widths = (cfg.refine_widths[-1], *cfg.gcn_widths)
-        self.gcn = nn.ModuleList(GraphConv(a, b) for a, b in zip(widths[:-1], widths[1:]))
+        self.gcn = nn.ModuleList(GraphConv(a, b) for a, b in itertools.pairwise(widths))
         self.head = nn.Linear(widths[-1], 3)
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)

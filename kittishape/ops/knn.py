@@ -12,6 +12,9 @@ def _sq_dists(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     full-size temporaries (the matrix is memory-bound at 2048²); clamped, as rounding can dip
     below zero.
     """
+    if a.dtype in (torch.float16, torch.bfloat16):  # neighbour ranks need the precision
+        a, b = a.float(), b.float()
+    b = b.to(a.dtype)
     one_a = torch.ones_like(a[..., :1])
     one_b = torch.ones_like(b[..., :1])
     aa = torch.cat([a, (a * a).sum(-1, keepdim=True), one_a], dim=-1)

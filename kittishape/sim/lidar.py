@@ -25,8 +25,8 @@ class LidarModel:
     max_range: float = 80.0
     min_range: float = 2.0
     range_noise: float = 0.02  # σ, metres
-    dropout: float = 0.06  # random loss
-    far_dropout: float = 0.25  # extra loss at max range (linear in range)
+    dropout: float = 0.03  # random loss
+    far_dropout: float = 0.1  # extra loss at max range (linear in range)
 
     @property
     def elevations(self) -> np.ndarray:

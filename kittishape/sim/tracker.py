@@ -19,8 +19,8 @@ from kittishape.formats.kitti import TrackRow
 
 @dataclass(frozen=True)
 class TrackerNoise:
-    centre_sigma: float = 0.05  # metres at 0 m …
-    centre_sigma_per_m: float = 0.0025  # … growing with range
+    centre_sigma: float = 0.035  # metres at 0 m …
+    centre_sigma_per_m: float = 0.0008  # … growing with range
     heading_sigma_deg: float = 1.5
     size_sigma: float = 0.03  # relative
     flip_prob_far: float = 0.15  # per frame, beyond flip_range with few points

@@ -1,0 +1,77 @@
+"""``temporal``: the paper's network, online, batched across tracklets."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from kittishape.frames import NormalisedFrame
+from kittishape.methods.base import Completion, CompletionMethod
+from kittishape.model.network import TemporalCompletionNet, TrackState
+
+WEIGHTS_NAME = "temporal_cpu.safetensors"
+
+
+def default_weights() -> Path:
+    """``$KITTISHAPE_WEIGHTS``, else the weights shipped in the repository's ``weights/``."""
+    env = os.environ.get("KITTISHAPE_WEIGHTS")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[2] / "weights" / WEIGHTS_NAME
+
+
+class TemporalMethod(CompletionMethod):
+    """Temporal completion network; per-tracklet GRU memory and window in :class:`TrackState`.
+
+    Args:
+        precision: ``fp32`` or ``bf16`` (weights and activations cast to bfloat16: AMX matmuls).
+        refine / temporal: the ablations (no stage 2; no memory and window).
+    """
+
+    name = "temporal"
+
+    def __init__(self, net: TemporalCompletionNet, info: dict | None = None,
+                 precision: str = "fp32", device: str = "cpu", refine: bool = True,
+                 temporal: bool = True, weights: Path | None = None) -> None:
+        self.precision, self.device = precision, torch.device(device)
+        self.dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+        self.net = net.to(self.device, self.dtype).eval()
+        self.net.gru.float()  # the memory stays fp32: it integrates over a whole track
+        self.info = info or {}
+        self.refine, self.temporal = refine, temporal
+        self.weights = weights
+
+    @classmethod
+    def from_weights(cls, path: Path | None = None, precision: str = "fp32",
+                     device: str = "cpu", **kw: Any) -> TemporalMethod:
+        from kittishape.model.io import load_weights
+
+        path = Path(path) if path else default_weights()
+        net, info = load_weights(path, device=device)
+        return cls(net, info, precision, device, weights=path, **kw)
+
+    def config(self) -> dict:
+        return {"method": self.name, "weights": str(self.weights), "refine": self.refine,
+                "temporal": self.temporal, "model": self.net.cfg.to_dict(),
+                "trained": {k: self.info.get(k) for k in ("stage", "steps", "date")}}
+
+    def new_state(self, seed: int) -> TrackState:
+        return TrackState()
+
+    def step(self, states: list[TrackState], frames: list[NormalisedFrame]) -> list[Completion]:
+        x = torch.as_tensor(np.stack([f.points for f in frames]), device=self.device)
+        return self.complete(states, x.to(self.dtype))
+
+    def complete(self, states: list[TrackState], x: torch.Tensor) -> list[Completion]:
+        """(B, N, 3) inputs of ``len(states)`` tracklets → completions (states updated)."""
+        out = self.net.step(states, x.to(self.device, self.dtype), refine=self.refine,
+                            temporal=self.temporal)
+        pts = out.final.float().cpu().numpy()
+        rot = out.rotation.double().cpu().numpy()
+        tr = out.translation.double().cpu().numpy()
+        return [Completion(points=pts[b], rotation=rot[b], translation=tr[b])
+                for b in range(len(states))]
