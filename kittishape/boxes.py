@@ -80,3 +80,28 @@ def box_corners(l: float, w: float, h: float) -> np.ndarray:
     """(8, 3) corners of a box in its own metric object frame."""
     sx, sy, sz = np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")
     return np.stack([sx.ravel() * l / 2, sy.ravel() * w / 2, sz.ravel() * h / 2], axis=1)
+
+
+def matrix_to_rotvec(r: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation → (3,) axis · angle (radians), Rodrigues."""
+    cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
+    angle = math.acos(cos)
+    if angle < 1e-12:
+        return np.zeros(3)
+    if math.pi - angle < 1e-6:  # near π the antisymmetric part vanishes: use the diagonal
+        axis = np.sqrt(np.maximum((np.diag(r) + 1.0) / 2.0, 0.0))
+        axis[1] = math.copysign(axis[1], r[0, 1] + r[1, 0])
+        axis[2] = math.copysign(axis[2], r[0, 2] + r[2, 0])
+        return axis / np.linalg.norm(axis) * angle
+    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return w / (2.0 * math.sin(angle)) * angle
+
+
+def rotvec_to_matrix(v: np.ndarray) -> np.ndarray:
+    """(3,) axis · angle → (3, 3) rotation, Rodrigues."""
+    angle = float(np.linalg.norm(v))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = np.asarray(v, float) / angle
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * kx @ kx

@@ -7,6 +7,9 @@ Results layout (``OUT/SSSS/``)::
     frames.csv             one row per track and frame: status, input points, boxes, files
     consistency.csv        CD between consecutive outputs, groups of 5 (the paper's Table I)
     refined_tracks.txt     the refined boxes, AB3DMOT data_0 layout
+                           (frames.csv also holds the predicted alignment: align_r* is the
+                           rotation vector [rad], align_t* the translation [normalised units],
+                           canonical = R · tracker_normalised + t)
     TTTT/FFFFFF.ply        completed shape, normalised canonical object frame
     TTTT/FFFFFF_velo.ply   the same shape in the velodyne frame (refined pose)
     TTTT/track.json        written last for a tracklet: marks it finished (reruns skip it)
@@ -30,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from kittishape.boxes import rect_pose_to_box
+from kittishape.boxes import matrix_to_rotvec, rect_pose_to_box
 from kittishape.datasets.kitti_tracking import KittiTrackingSequence
 from kittishape.errors import UserError
 from kittishape.formats.atomic import atomic_write_text
@@ -44,7 +47,8 @@ from kittishape.tracklets import Tracklet, build_tracklets
 AB3DMOT_CAR_THRESHOLD = 3.24  # AB3DMOT's own Car score threshold (PointRCNN detections)
 FRAME_COLUMNS = [
     "track_id", "tracklet", "frame", "status", "n_points", "score", "h", "w", "l", "x", "y",
-    "z", "ry", "ref_x", "ref_y", "ref_z", "ref_ry", "cd_gt_x1e4", "ply", "ply_velo",
+    "z", "ry", "ref_x", "ref_y", "ref_z", "ref_ry", "align_rx", "align_ry", "align_rz",
+    "align_tx", "align_ty", "align_tz", "cd_gt_x1e4", "ply", "ply_velo",
 ]
 
 
@@ -261,6 +265,10 @@ class CompletionPipeline:
             write_ply(d / f"{name}_world.ply", world, ("kittishape world frame (oxts)",))
         rec = self._record(tl, nf.row, "ok", nf.n_observed)
         rec.update(self._refined_box(nf, comp))
+        rv = matrix_to_rotvec(comp.rotation)
+        for k, axis in enumerate("xyz"):
+            rec[f"align_r{axis}"] = float(rv[k])
+            rec[f"align_t{axis}"] = float(comp.translation[k])
         if gt is not None:
             rec["cd_gt_x1e4"] = 1e4 * chamfer_np(comp.points, gt / nf.scale)
         rec["ply"] = f"{d.name}/{name}.ply"
@@ -282,7 +290,9 @@ class CompletionPipeline:
             "track_id": tl.track_id, "tracklet": tl.key, "frame": r.frame, "status": status,
             "n_points": n, "score": r.score, "h": r.h, "w": r.w, "l": r.l, "x": r.x, "y": r.y,
             "z": r.z, "ry": r.ry, "ref_x": math.nan, "ref_y": math.nan, "ref_z": math.nan,
-            "ref_ry": math.nan, "cd_gt_x1e4": math.nan, "ply": "", "ply_velo": "",
+            "ref_ry": math.nan, **{f"align_{c}": math.nan for c in
+                                   ("rx", "ry", "rz", "tx", "ty", "tz")},
+            "cd_gt_x1e4": math.nan, "ply": "", "ply_velo": "",
         }
 
     def _finish_tracklet(self, t: Tracklet, recs: list[dict]) -> None:

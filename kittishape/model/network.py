@@ -73,7 +73,7 @@ class TemporalCompletionNet(nn.Module):
         # FPS of P_align⁰ = FPS of the input (rigid), so its FPS order serves: control points
         # are its first n_control, FE's distinct points its first n_fe
         current = gather_points(enc.aligned[0], enc.fps_order[:, : self.cfg.n_fe])
-        ctrl = current[:, : self.cfg.n_control]
+        ctrl = gather_points(enc.aligned[0], enc.fps_order[:, : self.cfg.n_control])
         p_in = torch.cat([ctrl, coarse], dim=1)
         if not refine:
             return NetOutput(enc, coarse, p_in, p_in, None, h)

@@ -1,0 +1,121 @@
+"""The network as the pipeline's `temporal` method, and the embedded default."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from click.testing import CliRunner
+
+from cli.main import cli
+from kittishape.boxes import box_to_rect_pose, matrix_to_rotvec, rotvec_to_matrix
+from kittishape.formats.kitti import read_calib
+from kittishape.formats.ply import read_ply
+from kittishape.model.config import ModelConfig
+from kittishape.model.io import save_weights
+from kittishape.model.network import TemporalCompletionNet
+
+# a small net with the default 2048-point input and output, so it plugs into the pipeline as is
+SMALL = ModelConfig(tnet_widths=(8, 16), tnet_fc=(16,), enc_widths1=(8, 16), ftnet_widths=(8, 16),
+                    enc_widths2=(16, 32), code_dim=32, dec_widths=(32,), n_fe=128, ball_k=4,
+                    fe_widths=(8,), refine_widths=(16,), graph_k=4, gcn_widths=(16,))
+
+
+@pytest.fixture(scope="module")
+def small_weights(tmp_path_factory) -> Path:
+    torch.manual_seed(0)
+    net = TemporalCompletionNet(SMALL)
+    with torch.no_grad():  # a visible, non-identity alignment so the round trip means something
+        net.encoder.tnets[0].head.bias.copy_(torch.tensor([1.0, 0.2, 0, -0.2, 1.0, 0.1,
+                                                           0.02, -0.03, 0.01]))
+    p = tmp_path_factory.mktemp("w") / "small.safetensors"
+    save_weights(net, p, {"stage": 0})
+    return p
+
+
+def test_rotvec_round_trip():
+    rng = np.random.default_rng(0)
+    for v in rng.normal(size=(50, 3)):
+        v = v / np.linalg.norm(v) * rng.uniform(0, np.pi - 1e-3)  # angles in [0, π)
+        r = rotvec_to_matrix(v)
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(matrix_to_rotvec(r), v, atol=1e-9)
+    flip = rotvec_to_matrix(np.array([0.0, 0.0, np.pi]))
+    np.testing.assert_allclose(rotvec_to_matrix(matrix_to_rotvec(flip)), flip, atol=1e-9)
+
+
+def test_temporal_method_outputs_and_velodyne_frame(tiny_root: Path, tmp_path: Path,
+                                                    small_weights: Path):
+    out = tmp_path / "t"
+    res = CliRunner().invoke(cli, ["complete", "--seq", "3", "--root", str(tiny_root), "--tracks",
+                                   "gt", "--out", str(out), "--weights", str(small_weights), "-q"])
+    assert res.exit_code == 0, res.output
+    frames = pd.read_csv(out / "0003" / "frames.csv")
+    ok = frames[frames.status == "ok"]
+    assert len(ok) == 8 and sorted(ok.track_id.unique()) == [7, 8]
+    cfg = json.loads((out / "0003" / "config.json").read_text())
+    assert cfg["method_config"]["method"] == "temporal"
+    calib = read_calib(tiny_root / "training" / "calib" / "0003.txt")
+    for r in ok.itertuples():
+        canon = read_ply(out / "0003" / r.ply).astype(np.float64)
+        velo = read_ply(out / "0003" / r.ply_velo).astype(np.float64)
+        assert canon.shape == (2048, 3)
+        rot = rotvec_to_matrix(np.array([r.align_rx, r.align_ry, r.align_rz]))
+        t = np.array([r.align_tx, r.align_ty, r.align_tz])
+        assert np.degrees(np.linalg.norm(matrix_to_rotvec(rot))) > 5  # a real correction
+        # velodyne = tracker box ∘ (R, t)⁻¹ applied to the canonical output
+        o2v = calib.rect_to_velo @ box_to_rect_pose(r.h, r.w, r.l, r.x, r.y, r.z, r.ry)
+        diag = np.sqrt(r.h**2 + r.w**2 + r.l**2)
+        expect = ((canon - t) @ rot * diag) @ o2v[:3, :3].T + o2v[:3, 3]
+        np.testing.assert_allclose(velo, expect, atol=1e-4)
+        # the refined box differs from the tracker box by the predicted translation
+        assert abs(r.ref_x - r.x) + abs(r.ref_z - r.z) > 1e-3
+
+
+def test_temporal_is_deterministic_and_batch_invariant(tiny_root: Path, tmp_path: Path,
+                                                       small_weights: Path):
+    outs = []
+    for bs in (1, 4, 1):
+        o = tmp_path / f"bs{bs}_{len(outs)}"
+        res = CliRunner().invoke(cli, ["complete", "--seq", "3", "--root", str(tiny_root),
+                                       "--tracks", "gt", "--out", str(o), "--weights",
+                                       str(small_weights), "--batch-size", str(bs), "-q"])
+        assert res.exit_code == 0, res.output
+        outs.append({p.relative_to(o): read_ply(p) for p in sorted(o.rglob("*.ply"))})
+    assert outs[0].keys() == outs[1].keys() == outs[2].keys()
+    for k in outs[0]:
+        np.testing.assert_array_equal(outs[0][k], outs[2][k])  # same run twice: identical
+        np.testing.assert_allclose(outs[0][k], outs[1][k], atol=1e-5)  # batched: same to fp32
+
+
+def test_missing_weights_is_one_clear_error(tiny_root: Path, tmp_path: Path):
+    res = CliRunner().invoke(cli, ["complete", "--seq", "3", "--root", str(tiny_root), "--tracks",
+                                   "gt", "--out", str(tmp_path / "o"), "--weights",
+                                   str(tmp_path / "nope.safetensors")])
+    assert res.exit_code == 2 and "weights file not found" in res.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_embedded_default_main_job(tmp_path: Path, monkeypatch, small_weights: Path):
+    """`kittishape complete --seq 17` with no root: the embedded simulated sequence."""
+    monkeypatch.setenv("KITTISHAPE_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("KITTISHAPE_ROOT", raising=False)
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(cli, ["complete", "--seq", "17", "--weights", str(small_weights)])
+    assert res.exit_code == 0, res.output
+    assert "generating the embedded simulated sequence 0017" in res.output
+    seq_dir = tmp_path / "results" / "temporal" / "0017"
+    assert f"-> {Path('results') / 'temporal' / '0017'}" in res.output
+    frames = pd.read_csv(seq_dir / "frames.csv")
+    sim_tracks = {int(k) for k in json.loads((tmp_path / "cache" / "sim-v1" / "training" /
+                                              "shapes" / "0017" / "scene.json").read_text())
+                  ["tracker_ids"]}
+    ok = frames[frames.status == "ok"]
+    confident = set(frames.track_id)
+    assert confident <= sim_tracks and len(confident) >= 3
+    assert set(ok.track_id) == confident  # every simulated (confident) track has outputs
+    assert ok.cd_gt_x1e4.notna().all()
