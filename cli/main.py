@@ -320,18 +320,21 @@ def evaluate(data, weights, out, shapes, draws, frames, kind, seed, quiet) -> No
 @click.option("--tracks", type=click.Path(path_type=Path), default=None,
               help="AB3DMOT results for the cropping benchmark.")
 @click.option("--batches", default="1,8,32", show_default=True)
-def benchmark(weights, preset, root, seq, tracks, batches) -> None:
+@click.option("--model/--no-model", default=True, show_default=True,
+              help="Benchmark the network (--no-model: only reading + cropping).")
+def benchmark(weights, preset, root, seq, tracks, batches, model) -> None:
     """Print ms/object (fp32, bf16; batch 1, 8, 32), FLOPs, the FLOP floor, and with --root the
     reading + cropping time per scan."""
     import pandas as pd
 
     from kittishape.bench import bench_crop, bench_model
 
-    torch_net = _load_net(weights, preset)
-    counts = torch_net.parameter_count()
-    click.echo("parameters: " + ", ".join(f"{k} {v:,}" for k, v in counts.items()))
-    rows = bench_model(torch_net, tuple(int(b) for b in batches.split(",")))
-    click.echo(pd.DataFrame(rows).to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+    if model:
+        torch_net = _load_net(weights, preset)
+        counts = torch_net.parameter_count()
+        click.echo("parameters: " + ", ".join(f"{k} {v:,}" for k, v in counts.items()))
+        rows = bench_model(torch_net, tuple(int(b) for b in batches.split(",")))
+        click.echo(pd.DataFrame(rows).to_string(index=False, float_format=lambda v: f"{v:.2f}"))
     if root is not None:
         r = bench_crop(root, seq, tracks if tracks else root / "training" / "tracker" / "data_0")
         click.echo(f"read + crop: {r['read_crop_ms_per_scan']:.1f} ms/scan (read "

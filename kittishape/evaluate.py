@@ -7,7 +7,10 @@ Tables (CD ×10⁴ in the normalised canonical frame unless said):
   (Tables V, VII), and ``temporal`` on undisturbed input;
 - ``alignment``: CD and EMD of P_align⁰ vs the ground-truth-aligned input, and of the unaligned
   input (Table VI); plus the rotation error of the T-Net in degrees;
-- ``inputs``: frame-1 and frame-5 CD for 2048 / 1024 / 512 / 256 distinct input points (Table IX).
+- ``inputs``: CD at frames 1..5 for 2048 / 1024 / 512 / 256 distinct input points (Table IX).
+
+Ablations, undisturbed input and input counts run over ``ablation_frames`` (5, as the paper's
+Tables VII and IX); the main temporal and baseline runs over ``frames`` (10, Table V).
 """
 
 from __future__ import annotations
@@ -41,7 +44,7 @@ class EvalConfig:
     batch_size: int = 32
     seed: int = 0
     inputs: tuple[int, ...] = (2048, 1024, 512, 256)
-    input_frames: int = 5
+    ablation_frames: int = 5  # ablations, undisturbed input and input counts (Tables VII, IX)
 
 
 def _cd(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
@@ -111,12 +114,13 @@ def evaluate(cfg: EvalConfig, quiet: bool = False) -> dict[str, pd.DataFrame]:
                             kind=cfg.kind, first_frames=True, seed=cfg.seed + 1000 * d,
                             limit=cfg.shapes)
         items = list(range(len(ds)))
+        n_abl = min(cfg.ablation_frames, cfg.frames)
         for name, refine, temporal in (("temporal", True, True), ("no_temporal", True, False),
                                        ("no_refine", False, True)):
-            cds, al = _run_network(method, ds, items, cfg.frames, refine, temporal,
-                                   cfg.batch_size)
+            n_fr = cfg.frames if name == "temporal" else n_abl
+            cds, al = _run_network(method, ds, items, n_fr, refine, temporal, cfg.batch_size)
             rows += [{"draw": d, "method": name, "input": "disturbed", "frame": t + 1,
-                      "cd_x1e4": float(cds[:, t].mean())} for t in range(cfg.frames)]
+                      "cd_x1e4": float(cds[:, t].mean())} for t in range(n_fr)]
             if name == "temporal":
                 align_rows.append({"draw": d, **al})
         for name in ("accumulate", "raw"):
@@ -126,17 +130,16 @@ def evaluate(cfg: EvalConfig, quiet: bool = False) -> dict[str, pd.DataFrame]:
         clean = SimCarsDataset(Path(cfg.data), "test", n_frames=cfg.frames, n_points=n_pts,
                                kind=cfg.kind, first_frames=True, seed=cfg.seed + 1000 * d,
                                disturb=False, limit=cfg.shapes)
-        cds, _ = _run_network(method, clean, items, cfg.frames, True, True, cfg.batch_size)
+        cds, _ = _run_network(method, clean, items, n_abl, True, True, cfg.batch_size)
         rows += [{"draw": d, "method": "temporal", "input": "undisturbed", "frame": t + 1,
-                  "cd_x1e4": float(cds[:, t].mean())} for t in range(cfg.frames)]
+                  "cd_x1e4": float(cds[:, t].mean())} for t in range(n_abl)]
         for n_in in cfg.inputs:
-            sub = SimCarsDataset(Path(cfg.data), "test", n_frames=cfg.input_frames,
+            sub = SimCarsDataset(Path(cfg.data), "test", n_frames=n_abl,
                                  n_points=n_pts, kind=cfg.kind, first_frames=True,
                                  seed=cfg.seed + 1000 * d, n_input=n_in, limit=cfg.shapes)
-            cds, _ = _run_network(method, sub, items, cfg.input_frames, True, True,
-                                  cfg.batch_size)
+            cds, _ = _run_network(method, sub, items, n_abl, True, True, cfg.batch_size)
             input_rows += [{"draw": d, "n_input": n_in, "frame": t + 1,
-                            "cd_x1e4": float(cds[:, t].mean())} for t in range(cfg.input_frames)]
+                            "cd_x1e4": float(cds[:, t].mean())} for t in range(n_abl)]
         note(f"draw {d + 1}/{cfg.draws} done")
     frames = pd.DataFrame(rows)
     table_frames = frames.groupby(["method", "input", "frame"]).cd_x1e4.mean().unstack("frame")
@@ -158,8 +161,11 @@ def write_results(tables: dict[str, pd.DataFrame], out: Path) -> list[Path]:
         atomic_write_text(p, df.to_csv(float_format="%.4f"))
         paths.append(p)
     fr = tables["frames"]
-    series = {f"{m} ({i})": fr.loc[(m, i)].to_numpy() for m, i in fr.index}
+    series = {f"{m} ({i})": fr.loc[(m, i)].dropna().to_numpy() for m, i in fr.index}
     write_png(out / "cd_over_frames.png", line_plot(series, xlabel="frame", ylabel="CD x1e4"))
+    # the plot carries no font: its legend (colour swatches, top to bottom) is listed here
+    atomic_write_text(out / "cd_over_frames.txt", "CD x1e4 over frames; legend top to bottom:\n"
+                      + "\n".join(f"{k + 1}. {name}" for k, name in enumerate(series)) + "\n")
     paths.append(out / "cd_over_frames.png")
     return paths
 

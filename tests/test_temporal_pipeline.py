@@ -119,3 +119,29 @@ def test_embedded_default_main_job(tmp_path: Path, monkeypatch, small_weights: P
     assert confident <= sim_tracks and len(confident) >= 3
     assert set(ok.track_id) == confident  # every simulated (confident) track has outputs
     assert ok.cd_gt_x1e4.notna().all()
+
+
+def test_shipped_weights_run_the_default_main_job(tmp_path: Path, monkeypatch):
+    """The README's main job with the shipped network: outputs for every track, and closer to
+    the true shapes than the raw crops."""
+    from kittishape.methods.temporal import default_weights
+
+    if not default_weights().is_file():
+        pytest.skip(f"no shipped weights at {default_weights()}")
+    monkeypatch.setenv("KITTISHAPE_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("KITTISHAPE_ROOT", raising=False)
+    monkeypatch.delenv("KITTISHAPE_WEIGHTS", raising=False)
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(cli, ["complete", "--seq", "17", "-q"])
+    assert res.exit_code == 0, res.output
+    res = CliRunner().invoke(cli, ["complete", "--seq", "17", "-q", "--method", "raw"])
+    assert res.exit_code == 0, res.output
+    net = pd.read_csv(tmp_path / "results" / "temporal" / "0017" / "frames.csv")
+    raw = pd.read_csv(tmp_path / "results" / "raw" / "0017" / "frames.csv")
+    ok = net[net.status == "ok"]
+    assert set(ok.track_id) == set(net.track_id) and len(ok) > 50
+    for r in ok.head(5).itertuples():
+        pts = read_ply(tmp_path / "results" / "temporal" / "0017" / r.ply)
+        assert pts.shape == (2048, 3) and np.isfinite(pts).all()
+        assert np.abs(pts).max() < 0.8
+    assert ok.cd_gt_x1e4.mean() < 0.5 * raw[raw.status == "ok"].cd_gt_x1e4.mean()

@@ -9,6 +9,7 @@ per frame and per epoch.
 
 from __future__ import annotations
 
+import functools
 import io
 import math
 from collections.abc import Iterator
@@ -119,6 +120,15 @@ def draw_disturbance(rng: np.random.Generator, n: int, max_deg: float = MAX_ROT_
     return euler_to_matrix(ang), rng.uniform(-max_t, max_t, (n, 3))
 
 
+@functools.lru_cache(maxsize=64)
+def _load_shard(path: str) -> dict[str, np.ndarray]:
+    # cached: evaluation builds many datasets over the same shards (read-only afterwards)
+    sh = dict(np.load(path))
+    for k in ("lidar", "depth"):
+        sh[f"{k}_off"] = np.concatenate([[0], np.cumsum(sh[f"{k}_n"].ravel())])
+    return sh
+
+
 class SimCarsDataset(torch.utils.data.Dataset):
     """Sequences of ``n_frames`` disturbed partial views of simulated cars.
 
@@ -144,13 +154,12 @@ class SimCarsDataset(torch.utils.data.Dataset):
             from kittishape.errors import UserError
 
             raise UserError(f"no shards in {Path(root) / split}: run kittishape make-data")
-        self.shards = [dict(np.load(f)) for f in files]
+        if limit is not None:  # shards hold SHARD shapes: load only what the limit needs
+            files = files[: (limit + SHARD - 1) // SHARD]
+        self.shards = [_load_shard(str(f)) for f in files]
         self.index = [(s, i) for s, sh in enumerate(self.shards) for i in range(len(sh["gt"]))]
         if limit is not None:
             self.index = self.index[:limit]
-        for sh in self.shards:
-            for k in ("lidar", "depth"):
-                sh[f"{k}_off"] = np.concatenate([[0], np.cumsum(sh[f"{k}_n"].ravel())])
         self.n_frames, self.n_points, self.kind = n_frames, n_points, kind
         self.disturb, self.first_frames, self.seed = disturb, first_frames, seed
         self.n_input = n_input
