@@ -149,3 +149,35 @@ def test_simulated_sequence_parses_and_completes(tmp_path):
     assert len(ok) > 0 and (ok.cd_gt_x1e4 > 0).all()
     again = CliRunner().invoke(cli, ["simulate", "--seq", "4", "--out", str(tmp_path / "sim")])
     assert again.exit_code == 2 and "--overwrite" in again.output
+
+
+def test_training_shards_and_disturbance(tmp_path):
+    import torch
+
+    from kittishape.datasets.simcars import SimCarsDataset, write_split
+    from kittishape.sim.partials import N_VIEWS
+
+    assert write_split(tmp_path, "train", 2) == 1
+    assert write_split(tmp_path, "train", 2) == 0  # resumable: nothing left to make
+    ds = SimCarsDataset(tmp_path, "train", n_frames=3, n_points=256, kind="lidar")
+    assert len(ds) == 2
+    views = [ds.view(0, "lidar", v) for v in range(N_VIEWS)]
+    assert all(3 <= len(v) for v in views)
+    # lidar partials show ring structure: few distinct elevations seen from the sensor
+    assert max(np.abs(v).max() for v in views) <= 0.5 + 0.02
+    item = ds[0]
+    rot, trans = item["rot"].double(), item["trans"].double()
+    # aligned = rot · partial + trans, exactly
+    rec = torch.einsum("tij,tnj->tni", rot, item["partial"].double()) + trans[:, None]
+    torch.testing.assert_close(rec, item["aligned"].double(), atol=1e-5, rtol=0)
+    # the disturbance: |angles| <= 20 deg about each axis (so <= ~35 deg in all), |t| <= 0.1
+    angle = torch.rad2deg(torch.arccos(((rot.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2)))
+    assert (angle <= 35.0).all() and (angle > 0.1).all()
+    t_e = -torch.einsum("tji,tj->ti", rot, trans)  # the translation that was applied
+    assert (t_e.abs() <= 0.1 + 1e-6).all()
+    # frames are disturbed independently, and differently in another epoch
+    assert not torch.allclose(rot[0], rot[1])
+    ds.epoch = 1
+    assert not torch.allclose(ds[0]["rot"], item["rot"])
+    clean = SimCarsDataset(tmp_path, "train", n_frames=2, n_points=256, disturb=False)[1]
+    torch.testing.assert_close(clean["partial"], clean["aligned"])

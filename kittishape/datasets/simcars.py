@@ -27,6 +27,15 @@ MAX_ROT_DEG = 20.0
 MAX_TRANS = 0.1
 
 
+def _training_lidar():
+    from kittishape.sim.lidar import LidarModel
+
+    # the settings the shipped weights were trained with (more dropout than the sequence
+    # simulator's KITTI-calibrated defaults: sparser, harder training partials); pinned so that
+    # make-data regenerates the same data
+    return LidarModel(dropout=0.06, far_dropout=0.25)
+
+
 def shape_seed(split: str, index: int, seed: int = 0) -> int:
     """The generator seed of shape ``index`` of a split (splits never overlap)."""
     return SPLIT_BASE[split] + 100_000 * seed + index
@@ -50,7 +59,8 @@ def make_shard(split: str, shard: int, n_shapes: int, seed: int = 0, dense: bool
             out["gt16k"].append(ground_truth_points(car, 16384, seed=s + 1) / diag)
         out["dims"].append(car.dims)
         out["seeds"].append(s)
-        for kind, views in (("lidar", lidar_views(car, rng)), ("depth", depth_views(car, rng))):
+        lidar = lidar_views(car, rng, lidar=_training_lidar())
+        for kind, views in (("lidar", lidar), ("depth", depth_views(car, rng))):
             out[f"{kind}_pts"].extend(views)
             out[f"{kind}_n"].append([len(v) for v in views])
     arrays = {
