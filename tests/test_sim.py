@@ -163,7 +163,7 @@ def test_training_shards_and_disturbance(tmp_path):
     assert len(ds) == 2
     views = [ds.view(0, "lidar", v) for v in range(N_VIEWS)]
     assert all(3 <= len(v) for v in views)
-    # lidar partials show ring structure: few distinct elevations seen from the sensor
+    # partials live in the normalised frame: inside the ball of radius 0.5 (plus range noise)
     assert max(np.abs(v).max() for v in views) <= 0.5 + 0.02
     item = ds[0]
     rot, trans = item["rot"].double(), item["trans"].double()
@@ -171,7 +171,7 @@ def test_training_shards_and_disturbance(tmp_path):
     rec = torch.einsum("tij,tnj->tni", rot, item["partial"].double()) + trans[:, None]
     torch.testing.assert_close(rec, item["aligned"].double(), atol=1e-5, rtol=0)
     # the disturbance: |angles| <= 20 deg about each axis (so <= ~35 deg in all), |t| <= 0.1
-    angle = torch.rad2deg(torch.arccos(((rot.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2)))
+    angle = torch.rad2deg(torch.arccos((rot.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2))
     assert (angle <= 35.0).all() and (angle > 0.1).all()
     t_e = -torch.einsum("tji,tj->ti", rot, trans)  # the translation that was applied
     assert (t_e.abs() <= 0.1 + 1e-6).all()
