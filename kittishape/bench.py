@@ -36,6 +36,12 @@ def matmul_peak(dtype: torch.dtype, n: int = 2048, reps: int = 10) -> float:
     return 2 * n**3 * reps / (time.perf_counter() - t)
 
 
+def bf16_is_fast() -> bool:
+    """Whether bf16 matmuls beat fp32 here (AMX / AVX512-BF16); without them they are ~100x
+    slower on the CPU, and timing the network in bf16 would take hours."""
+    return matmul_peak(torch.bfloat16, n=256, reps=2) > matmul_peak(torch.float32, n=256, reps=2)
+
+
 def time_step(net: TemporalCompletionNet, batch: int, dtype: torch.dtype, reps: int = 3
               ) -> float:
     """Milliseconds per object of an online step (window full) at a batch size."""
@@ -57,9 +63,14 @@ def bench_model(net: TemporalCompletionNet, batches=(1, 8, 32)) -> list[dict]:
     flops = model_flops(net, 1)
     rows = []
     for prec, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+        peak = matmul_peak(dtype, n=512, reps=3)
+        if dtype == torch.bfloat16 and not bf16_is_fast():
+            rows.append({"precision": "bf16", "batch": 0, "ms_per_object": float("nan"),
+                         "gflop_per_object": flops / 1e9, "matmul_peak_gflops": peak / 1e9,
+                         "flop_floor_ms": flops / peak * 1e3})  # skipped: no AMX / AVX512-BF16
+            continue
         m = copy.deepcopy(net).to(dtype).eval()
         m.gru.float()
-        peak = matmul_peak(dtype)
         for b in batches:
             rows.append({"precision": prec, "batch": b, "ms_per_object": time_step(m, b, dtype),
                          "gflop_per_object": flops / 1e9, "matmul_peak_gflops": peak / 1e9,
