@@ -12,7 +12,6 @@ Checkpoints (``RUN/stageK.ckpt``) make every stage resumable; the loss log is ``
 from __future__ import annotations
 
 import csv
-import json
 import math
 import sys
 import time
@@ -216,6 +215,3 @@ def _info(cfg: TrainConfig, w: LossWeights, step: int, seconds: float, dev) -> d
             "loss_weights": asdict(w), "seconds": round(seconds, 1), "hardware": hw,
             "date": time.strftime("%Y-%m-%d"), "torch": torch.__version__}
 
-
-def write_info(path: Path, info: dict) -> None:
-    Path(path).write_text(json.dumps(info, indent=2))
