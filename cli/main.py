@@ -139,14 +139,14 @@ def consistency(run_dirs, seq, save) -> None:
     RUN_DIR is a results folder (results/accumulate) or one sequence in it (results/raw/0012);
     give several to compare methods.
     """
+    import pandas as pd
+
     from kittishape.consistency import consistency_table, format_summary, summarise
     from kittishape.formats.atomic import atomic_write_text
 
     tables = {}
     for rd in run_dirs:
         seq_dirs = _seq_dirs(rd, seq)
-        import pandas as pd
-
         parts = []
         for sd in seq_dirs:
             t = consistency_table(sd)

@@ -63,12 +63,9 @@ def bench_model(net: TemporalCompletionNet, batches=(1, 8, 32)) -> list[dict]:
     flops = model_flops(net, 1)
     rows = []
     for prec, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
-        peak = matmul_peak(dtype, n=512, reps=3)
         if dtype == torch.bfloat16 and not bf16_is_fast():
-            rows.append({"precision": "bf16", "batch": 0, "ms_per_object": float("nan"),
-                         "gflop_per_object": flops / 1e9, "matmul_peak_gflops": peak / 1e9,
-                         "flop_floor_ms": flops / peak * 1e3})  # skipped: no AMX / AVX512-BF16
-            continue
+            continue  # no AMX / AVX512-BF16: bf16 would be ~100x slower; nothing to report
+        peak = matmul_peak(dtype, n=512, reps=3)
         m = copy.deepcopy(net).to(dtype).eval()
         m.gru.float()
         for b in batches:

@@ -60,7 +60,7 @@ class TrainConfig:
     device: str = "auto"
 
 
-def frame_losses(net: TemporalCompletionNet, out, batch: dict, t: int, w: LossWeights,
+def frame_losses(out, batch: dict, t: int, w: LossWeights,
                  stage: int) -> dict[str, torch.Tensor]:
     """Per-frame loss terms (each a scalar) for frame ``t`` of a batch."""
     terms: dict[str, torch.Tensor] = {}
@@ -155,15 +155,17 @@ def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = 
         step += 1
         if step % cfg.log_every == 0 or step == cfg.steps:
             el = time.perf_counter() - t_start
-            row = [cfg.stage, step, float(loss)] + [
-                float(terms[k]) if k in terms else "" for k in
+            terms = {k: float(v.detach()) for k, v in terms.items()}
+            loss = float(loss.detach())
+            row = [cfg.stage, step, loss] + [
+                terms[k] if k in terms else "" for k in
                 ("emd", "huber", "cd_r", "cd_f", "lap", "temporal")] + [sched.get_last_lr()[0],
                                                                         round(el, 1)]
             writer.writerow(row)
             log.flush()
             if not quiet:
-                print(f"stage {cfg.stage} step {step}/{cfg.steps} loss {float(loss):.4f} "
-                      + " ".join(f"{k} {float(v):.4f}" for k, v in terms.items())
+                print(f"stage {cfg.stage} step {step}/{cfg.steps} loss {loss:.4f} "
+                      + " ".join(f"{k} {v:.4f}" for k, v in terms.items())
                       + f" [{el:.0f} s]", file=sys.stderr)
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
             _checkpoint(ckpt_path, net, opt, sched, step, time.perf_counter() - t_start)
@@ -180,12 +182,11 @@ def _sequence_loss(net, batch, n_frames, w: LossWeights, stage: int) -> dict[str
     refine = stage >= 2
     for t in range(n_frames):
         past_t = torch.stack(past[-(net.cfg.window - 1):], 1) if past else None
-        valid = None
         if past_t is not None and past_t.shape[1] < net.cfg.window - 1:
             pad = net.cfg.window - 1 - past_t.shape[1]
             past_t = torch.cat([past_t[:, :1].expand(-1, pad, -1, -1), past_t], 1)
-        out = net(batch["partial"][:, t], hidden, past_t, valid, refine=refine)
-        for k, v in frame_losses(net, out, batch, t, w, stage).items():
+        out = net(batch["partial"][:, t], hidden, past_t, refine=refine)
+        for k, v in frame_losses(out, batch, t, w, stage).items():
             totals[k] = totals.get(k, 0.0) + v / n_frames
         if stage == 3 and prev is not None:
             tc = chamfer_distance(out.final, prev).mean() * w.temporal / (n_frames - 1)

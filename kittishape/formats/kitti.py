@@ -14,7 +14,7 @@ pandas APIs removed in 2.0 (see docs/design.md).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -230,15 +230,9 @@ def read_ab3dmot(path: Path, seq: int | None = None) -> list[TrackRow]:
         rows: list[TrackRow] = []
         for f in files:
             for r in _parse_rows(f, 17, "trk_withid"):
-                rows.append(_with_frame(r, int(f.stem)))
+                rows.append(replace(r, frame=int(f.stem)))
         return rows
     raise UserError(f"track file or folder not found: {path}")
-
-
-def _with_frame(r: TrackRow, frame: int) -> TrackRow:
-    from dataclasses import replace
-
-    return replace(r, frame=frame)
 
 
 def read_tracks(path: Path, seq: int) -> list[TrackRow]:

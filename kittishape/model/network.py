@@ -23,7 +23,6 @@ class TrackState:
 
     hidden: torch.Tensor | None = None
     window: list[torch.Tensor] = field(default_factory=list)
-    frames: int = 0
 
 
 @dataclass
@@ -124,7 +123,6 @@ class TemporalCompletionNet(nn.Module):
                 cur = gather_points(out.enc.aligned[0][i:i + 1],
                                     out.enc.fps_order[i:i + 1, : self.cfg.n_fe])[0]
                 s.window = [*s.window, cur.detach().float().cpu()][-max(w, 1):]
-            s.frames += 1
         return out
 
     def parameter_count(self) -> dict[str, int]:
