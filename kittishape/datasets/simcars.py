@@ -19,12 +19,18 @@ import numpy as np
 import torch
 
 from kittishape.formats.atomic import atomic_write_bytes
-from kittishape.frames import resample
+from kittishape.sim.pose_error import (  # noqa: F401  (re-exported: the loader's vocabulary)
+    MAX_ROT_DEG,
+    MAX_TRANS,
+    CropSpec,
+    draw_disturbance,
+    euler_to_matrix,
+    observe,
+    pick_model,
+)
 
 SHARD = 64
 SPLIT_BASE = {"train": 1_000_000, "val": 2_000_000, "test": 3_000_000}
-MAX_ROT_DEG = 20.0
-MAX_TRANS = 0.1
 
 
 def _training_lidar():
@@ -109,27 +115,6 @@ def _shard_job(job: tuple) -> None:
 
 
 # ---------------------------------------------------------------------------------------- loading
-def euler_to_matrix(angles: np.ndarray) -> np.ndarray:
-    """(..., 3) rotations about x, y, z (radians) → (..., 3, 3) R = Rz · Ry · Rx."""
-    a, b, c = angles[..., 0], angles[..., 1], angles[..., 2]
-    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
-    one, zero = np.ones_like(a), np.zeros_like(a)
-    rx = np.stack([one, zero, zero, zero, ca, -sa, zero, sa, ca], -1).reshape(*a.shape, 3, 3)
-    ry = np.stack([cb, zero, sb, zero, one, zero, -sb, zero, cb], -1).reshape(*a.shape, 3, 3)
-    rz = np.stack([cc, -sc, zero, sc, cc, zero, zero, zero, one], -1).reshape(*a.shape, 3, 3)
-    return rz @ ry @ rx
-
-
-def draw_disturbance(rng: np.random.Generator, n: int, max_deg: float = MAX_ROT_DEG,
-                     max_t: float = MAX_TRANS) -> tuple[np.ndarray, np.ndarray]:
-    """n independent pose disturbances: (n, 3, 3) rotations, (n, 3) translations.
-
-    Angles about each axis uniform in [−max_deg, max_deg], translation uniform in [−max_t, max_t].
-    """
-    ang = np.radians(rng.uniform(-max_deg, max_deg, (n, 3)))
-    return euler_to_matrix(ang), rng.uniform(-max_t, max_t, (n, 3))
-
-
 @functools.lru_cache(maxsize=64)
 def _load_shard(path: str) -> dict[str, np.ndarray]:
     # cached: evaluation builds many datasets over the same shards (read-only afterwards)
@@ -140,25 +125,29 @@ def _load_shard(path: str) -> dict[str, np.ndarray]:
 
 
 class SimCarsDataset(torch.utils.data.Dataset):
-    """Sequences of ``n_frames`` disturbed partial views of simulated cars.
+    """Sequences of ``n_frames`` partial views of simulated cars seen through erroneous boxes.
 
     Each item (tensors):
-        partial (T, N, 3): disturbed input, ``partial = R_e · aligned + t_e``;
-        aligned (T, N, 3): the same points undisturbed (the ground-truth-aligned input);
-        rot (T, 3, 3), trans (T, 3): the alignment that undoes the disturbance,
+        partial (T, N, 3): input in the tracker box's normalised frame;
+        aligned (T, N, 3): the same points in the canonical frame (the truth-aligned input);
+        rot (T, 3, 3), trans (T, 3): the alignment that undoes the error,
             ``aligned = rot · partial + trans``;
-        gt (2048, 3): the complete shape.
+        gt (2048, 3): the complete shape in the canonical frame;
+        box (T, 3): the tracker box's l, w, h / its diagonal.
 
     Args:
         kind: ``lidar``, ``depth`` or ``mix`` (each item picks one at random).
+        error: pose-error model, ``none``, ``kitti``, ``paper`` or ``mix``
+            (:mod:`kittishape.sim.pose_error`; each item draws one).
         first_frames: take views 0..T-1 (evaluation) instead of a random window (training).
-        disturb: apply the pose disturbance (False: rot = I, trans = 0).
+        disturb: False is ``error="none"`` without cropping (the undisturbed ablation).
         n_input: distinct points kept per view before lifting to ``n_points`` (Table IX).
     """
 
     def __init__(self, root: Path, split: str, n_frames: int = 3, n_points: int = 2048,
                  kind: str = "mix", disturb: bool = True, first_frames: bool = False,
-                 seed: int = 0, n_input: int | None = None, limit: int | None = None) -> None:
+                 seed: int = 0, n_input: int | None = None, limit: int | None = None,
+                 error: str = "paper") -> None:
         files = sorted((Path(root) / split).glob("shard_*.npz"))
         if not files:
             from kittishape.errors import UserError
@@ -172,14 +161,14 @@ class SimCarsDataset(torch.utils.data.Dataset):
             self.index = self.index[:limit]
         self.n_frames, self.n_points, self.kind = n_frames, n_points, kind
         self.disturb, self.first_frames, self.seed = disturb, first_frames, seed
-        self.n_input = n_input
+        self.n_input, self.error = n_input, error
         self.epoch = 0
 
     def __len__(self) -> int:
         return len(self.index)
 
     def view(self, item: int, kind: str, v: int) -> np.ndarray:
-        """(k, 3) float32 view ``v`` of one shape (normalised object frame, undisturbed)."""
+        """(k, 3) float32 view ``v`` of one shape (true normalised object frame)."""
         s, i = self.index[item]
         sh = self.shards[s]
         flat = i * sh[f"{kind}_n"].shape[1] + v
@@ -190,32 +179,26 @@ class SimCarsDataset(torch.utils.data.Dataset):
         s, i = self.index[item]
         return self.shards[s]["gt"][i]
 
-    def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
+    def dims(self, item: int) -> tuple[float, float, float]:
+        """The true (l, w, h) of a shape, metres."""
+        s, i = self.index[item]
+        return tuple(float(x) for x in self.shards[s]["dims"][i])
+
+    def observation(self, item: int):
+        """The item's :class:`kittishape.sim.pose_error.Observation` (numpy, with crops)."""
         rng = np.random.default_rng([self.seed, self.epoch, item])
         kind = self.kind if self.kind != "mix" else ("lidar" if rng.random() < 0.6 else "depth")
         n_views = self.shards[self.index[item][0]][f"{kind}_n"].shape[1]
         start = 0 if self.first_frames else int(rng.integers(0, n_views - self.n_frames + 1))
-        aligned = []
-        for v in range(start, start + self.n_frames):
-            pts = self.view(item, kind, v)
-            if self.n_input is not None and len(pts) > self.n_input:
-                pts = pts[rng.choice(len(pts), self.n_input, replace=False)]
-            aligned.append(resample(pts, self.n_points, rng))
-        aligned = np.stack(aligned)
-        if self.disturb:
-            r_e, t_e = draw_disturbance(rng, self.n_frames)
-        else:
-            r_e, t_e = np.tile(np.eye(3), (self.n_frames, 1, 1)), np.zeros((self.n_frames, 3))
-        partial = np.einsum("tij,tnj->tni", r_e, aligned) + t_e[:, None]
-        rot = np.transpose(r_e, (0, 2, 1))
-        trans = -np.einsum("tij,tj->ti", rot, t_e)
-        return {
-            "partial": torch.as_tensor(partial, dtype=torch.float32),
-            "aligned": torch.as_tensor(aligned, dtype=torch.float32),
-            "rot": torch.as_tensor(rot, dtype=torch.float32),
-            "trans": torch.as_tensor(trans, dtype=torch.float32),
-            "gt": torch.as_tensor(self.gt(item), dtype=torch.float32),
-        }
+        views = [self.view(item, kind, v) for v in range(start, start + self.n_frames)]
+        model = pick_model(self.error, rng) if self.disturb else "none"
+        return observe(views, self.gt(item), self.dims(item), model, rng, self.n_points,
+                       crop=CropSpec() if self.disturb else None, n_input=self.n_input)
+
+    def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
+        ob = self.observation(item)
+        return {k: torch.as_tensor(getattr(ob, k), dtype=torch.float32)
+                for k in ("partial", "aligned", "rot", "trans", "gt", "box")}
 
     def iter_batches(self, batch_size: int, shuffle: bool, rng: np.random.Generator
                      ) -> Iterator[dict[str, torch.Tensor]]:

@@ -1,0 +1,199 @@
+"""Observing a car through an erroneous box: the pose-error models of training and evaluation.
+
+A partial view is stored in the car's *true* normalised frame (true box centre, heading x, z up,
+/ true diagonal). A tracker or detector reports another box; the network sees the points in
+*that* box's normalised frame. Three error models:
+
+- ``none``: the tracker box is the true box;
+- ``kitti``: a KITTI-like tracker (AB3DMOT's error profile, the constants of
+  :class:`kittishape.sim.tracker.TrackerNoise`): centre error growing with range and shrinking
+  with the view's point count plus a per-track bias, ~1.5° heading noise, a few % of size error
+  (per track: AB3DMOT's Kalman filter keeps the size nearly constant);
+- ``paper``: the paper's disturbance of the normalised input: rotation about each axis uniform in
+  [−20°, 20°], translation uniform in [−0.1, 0.1] per axis, per frame.
+
+The network's canonical frame is the true object frame scaled by the *tracker* box's diagonal
+(the only scale known at inference), so the targets (aligned input, ground truth) are rescaled by
+true diagonal / tracker diagonal. With ``crop`` (``none`` and ``kitti``) the view is cut by the
+tracker box as the pipeline cuts a scan (margin, ground removal), so training sees the same
+truncated crops the pipeline produces.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from kittishape.sim.tracker import TrackerNoise
+
+ERROR_MODELS = ("none", "kitti", "paper")
+MIX = {"none": 0.2, "kitti": 0.4, "paper": 0.4}  # the training mixture (see docs/design.md)
+MAX_ROT_DEG = 20.0
+MAX_TRANS = 0.1
+
+
+def euler_to_matrix(angles: np.ndarray) -> np.ndarray:
+    """(..., 3) rotations about x, y, z (radians) → (..., 3, 3) R = Rz · Ry · Rx."""
+    a, b, c = angles[..., 0], angles[..., 1], angles[..., 2]
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    one, zero = np.ones_like(a), np.zeros_like(a)
+    rx = np.stack([one, zero, zero, zero, ca, -sa, zero, sa, ca], -1).reshape(*a.shape, 3, 3)
+    ry = np.stack([cb, zero, sb, zero, one, zero, -sb, zero, cb], -1).reshape(*a.shape, 3, 3)
+    rz = np.stack([cc, -sc, zero, sc, cc, zero, zero, zero, one], -1).reshape(*a.shape, 3, 3)
+    return rz @ ry @ rx
+
+
+def draw_disturbance(rng: np.random.Generator, n: int, max_deg: float = MAX_ROT_DEG,
+                     max_t: float = MAX_TRANS) -> tuple[np.ndarray, np.ndarray]:
+    """n independent paper disturbances: (n, 3, 3) rotations, (n, 3) translations.
+
+    Angles about each axis uniform in [−max_deg, max_deg], translation uniform in [−max_t, max_t].
+    """
+    ang = np.radians(rng.uniform(-max_deg, max_deg, (n, 3)))
+    return euler_to_matrix(ang), rng.uniform(-max_t, max_t, (n, 3))
+
+
+@dataclass(frozen=True)
+class CropSpec:
+    """How the pipeline cuts a box out of a scan (metres; :class:`kittishape.frames.CropConfig`)."""
+
+    margin: float = 0.1
+    ground: float = 0.1
+    min_points: int = 5
+
+
+@dataclass
+class Observation:
+    """Frames of one car seen through erroneous boxes (T frames, N points each).
+
+    Attributes:
+        partial: (T, N, 3) input in the tracker box's normalised frame.
+        aligned: (T, N, 3) the same points in the canonical frame (the truth-aligned input).
+        rot, trans: (T, 3, 3), (T, 3) the alignment that undoes the error:
+            ``aligned = rot · partial + trans`` (normalised units).
+        gt: (M, 3) the complete shape in the canonical frame.
+        box: (T, 3) the tracker box's l, w, h / its diagonal (known at inference).
+        scale: tracker diagonal / true diagonal.
+        diag: the tracker box diagonal in metres.
+        observed: per frame the distinct cropped points (k_t, 3), tracker normalised frame.
+    """
+
+    partial: np.ndarray
+    aligned: np.ndarray
+    rot: np.ndarray
+    trans: np.ndarray
+    gt: np.ndarray
+    box: np.ndarray
+    scale: float
+    diag: float
+    observed: list[np.ndarray]
+
+
+def _rz(yaw: np.ndarray) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    z, o = np.zeros_like(yaw), np.ones_like(yaw)
+    return np.stack([c, -s, z, s, c, z, z, z, o], -1).reshape(*yaw.shape, 3, 3)
+
+
+def _resample_idx(k: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    # kittishape.frames.resample's rule, on indices (so partial and aligned stay paired)
+    if k >= n:
+        return rng.choice(k, n, replace=False)
+    return np.concatenate([np.arange(k), rng.choice(k, n - k, replace=True)])
+
+
+def observe(views: list[np.ndarray], gt: np.ndarray, dims: tuple[float, float, float],
+            model: str, rng: np.random.Generator, n_points: int,
+            crop: CropSpec | None = CropSpec(), n_input: int | None = None,
+            noise: TrackerNoise = TrackerNoise(), distance: float | None = None) -> Observation:
+    """See ``views`` (each (k, 3), true normalised frame) through boxes drawn from ``model``.
+
+    Args:
+        gt: (M, 3) true shape, true normalised frame. dims: true (l, w, h), metres.
+        model: ``none``, ``kitti`` or ``paper``.
+        crop: cut each view by its tracker box as the pipeline does (``none``/``kitti`` only;
+            the paper's protocol feeds whole views). A crop left with fewer than
+            ``min_points`` points keeps the whole view.
+        n_input: keep at most this many distinct points per view before lifting (Table IX).
+        distance: the car's range in metres for the ``kitti`` centre error (default: drawn
+            uniform in [10, 45] m per car, where KITTI's tracked cars mostly are).
+    """
+    if model not in ERROR_MODELS:
+        raise ValueError(f"unknown pose-error model {model!r} (choose from {ERROR_MODELS})")
+    t = len(views)
+    dims_a = np.asarray(dims, np.float64)
+    d_true = float(np.linalg.norm(dims_a))
+    if model == "kitti":
+        size = np.exp(rng.normal(0.0, noise.size_sigma, 3))
+    else:
+        size = np.ones(3)
+    dims_t = dims_a * size
+    d_t = float(np.linalg.norm(dims_t))
+    scale = d_t / d_true
+    if model == "paper":
+        r_e, t_e = draw_disturbance(rng, t)
+    elif model == "kitti":
+        rng_d = distance if distance is not None else rng.uniform(10.0, 45.0)
+        bias = rng.normal(0.0, 0.5, 3)
+        n_pts = np.array([max(len(v), 1) for v in views], np.float64)
+        sig = (noise.centre_sigma + noise.centre_sigma_per_m * rng_d) * (1 + 3 / np.sqrt(n_pts))
+        # object frame: x, y horizontal, z up (the tracker's vertical error is ~0.4x)
+        c = (rng.normal(0.0, 1.0, (t, 3)) + bias) * sig[:, None] * np.array([1.0, 1.0, 0.4])
+        yaw = np.radians(rng.normal(0.0, noise.heading_sigma_deg, t))
+        r_e = np.transpose(_rz(yaw), (0, 2, 1))
+        t_e = -np.einsum("tij,tj->ti", r_e, c / d_t)
+    else:
+        r_e, t_e = np.tile(np.eye(3), (t, 1, 1)), np.zeros((t, 3))
+    do_crop = crop is not None and model != "paper"
+    half = np.r_[dims_t[0] / 2, dims_t[1] / 2, dims_t[2] / 2]
+    partial, aligned, observed = [], [], []
+    for k, v in enumerate(views):
+        a = v.astype(np.float64) / scale  # true normalised → canonical (/ tracker diagonal)
+        q = a @ r_e[k].T + t_e[k]
+        if do_crop:
+            qm = q * d_t
+            keep = np.all(np.abs(qm) <= half + crop.margin, axis=1)
+            keep &= qm[:, 2] >= -half[2] + crop.ground
+            if keep.sum() >= crop.min_points:
+                a, q = a[keep], q[keep]
+        if n_input is not None and len(q) > n_input:
+            sel = rng.choice(len(q), n_input, replace=False)
+            a, q = a[sel], q[sel]
+        idx = _resample_idx(len(q), n_points, rng)
+        partial.append(q[idx])
+        aligned.append(a[idx])
+        observed.append(q.astype(np.float32))
+    rot = np.transpose(r_e, (0, 2, 1))
+    trans = -np.einsum("tij,tj->ti", rot, t_e)
+    return Observation(
+        partial=np.stack(partial).astype(np.float32), aligned=np.stack(aligned).astype(np.float32),
+        rot=rot.astype(np.float32), trans=trans.astype(np.float32),
+        gt=(gt / scale).astype(np.float32),
+        box=np.tile(dims_t / d_t, (t, 1)).astype(np.float32), scale=scale, diag=d_t,
+        observed=observed)
+
+
+def pick_model(model: str, rng: np.random.Generator) -> str:
+    """``mix`` draws one of :data:`ERROR_MODELS` with the :data:`MIX` weights; others pass."""
+    if model != "mix":
+        return model
+    names = list(MIX)
+    return names[int(rng.choice(len(names), p=[MIX[n] for n in names]))]
+
+
+def yaw_of(rot: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) → (...,) the heading (rotation about z) of R's x axis, radians."""
+    return np.arctan2(rot[..., 1, 0], rot[..., 0, 0])
+
+
+def rotation_angle(rot: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) → (...,) the full rotation angle, radians."""
+    tr = np.trace(rot, axis1=-2, axis2=-1)
+    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+
+
+def wrap_angle(a: np.ndarray | float) -> np.ndarray:
+    """Angles wrapped to [−π, π)."""
+    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
