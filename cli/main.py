@@ -441,7 +441,8 @@ def gallery(out, count, seed) -> None:
     from kittishape.render import render_mesh, tile, write_png
     from kittishape.sim.shapes import generate_car
 
-    palette = np.array([[0.55, 0.62, 0.75], [0.15, 0.15, 0.15], [0.8, 0.3, 0.3]])
+    palette = np.array([[0.55, 0.62, 0.75], [0.15, 0.15, 0.15], [0.8, 0.3, 0.3],
+                        [0.35, 0.38, 0.45]])
     images, styles = [], []
     for k in range(count):
         car = generate_car(seed + k)

@@ -76,7 +76,7 @@ def test_ground_truth_is_on_the_outer_surface():
 
     wheel_v, wheel_t = car.parts(1)
     raw_wheel = sample_surface(wheel_v, wheel_t, 2000, np.random.default_rng(0))
-    assert deep_inside(raw_wheel) > 0.05  # the wheels do tuck into the body ...
+    assert deep_inside(raw_wheel) > 0.02  # the wheels do tuck into the body ...
     assert deep_inside(gt) < 0.002  # ... but no hidden surface reaches the ground truth
 
 

@@ -1,8 +1,11 @@
-"""Procedural car meshes: seven body styles, lofted from side, plan and section profiles.
+"""Procedural car meshes: eleven body styles, lofted from side, plan and section profiles.
 
 A car is a closed body (a loft of cross-sections along its length, capped at both ends), four
-closed wheels and optional closed mirrors, in the metric object frame (x forward, y left, z up,
-origin at the box centre) and exactly inside its ``l × w × h`` box. Dimensions are drawn from a
+closed wheels, optional closed mirrors and optional closed bumpers, in the metric object frame
+(x forward, y left, z up, origin at the box centre) and exactly inside its ``l × w × h`` box.
+Beyond the style's side profile, each car draws its own proportions (hood and roof positions by
+a monotone warp of the profile), roof and nose heights, how much of each end is rounded, plan-view
+taper, section squareness, tumblehome, ride height, wheel size and track, and bumpers. Dimensions are drawn from a
 normal fit to the per-track ``h w l`` of every Car in KITTI's 21 tracking training sequences
 (:data:`KITTI_CAR_DIMS`, refit by ``kittishape sim-dims``).
 """
@@ -39,6 +42,18 @@ STYLES: dict[str, list[tuple[float, float]]] = {
             (1.0, 0.42)],
     "pickup": [(0.0, 0.5), (0.01, 0.66), (0.37, 0.66), (0.39, 0.97), (0.62, 1.0), (0.75, 0.72),
                (0.96, 0.64), (1.0, 0.48)],
+    # low, long hood, fastback
+    "sports": [(0.0, 0.5), (0.03, 0.62), (0.2, 0.72), (0.45, 1.0), (0.58, 0.98), (0.72, 0.6),
+               (0.95, 0.45), (1.0, 0.38)],
+    # one-box people carrier: short hood, long raked windscreen
+    "mpv": [(0.0, 0.5), (0.015, 0.9), (0.05, 0.99), (0.55, 1.0), (0.8, 0.66), (0.96, 0.58),
+            (1.0, 0.45)],
+    # tall hatch with a sloping tailgate
+    "crossover": [(0.0, 0.52), (0.02, 0.8), (0.1, 0.97), (0.6, 1.0), (0.77, 0.7), (0.96, 0.64),
+                  (1.0, 0.5)],
+    # city car: almost no hood, upright tail
+    "micro": [(0.0, 0.5), (0.01, 0.85), (0.06, 0.98), (0.6, 1.0), (0.85, 0.68), (0.97, 0.6),
+              (1.0, 0.48)],
 }
 STYLE_NAMES = tuple(STYLES)
 
@@ -49,7 +64,7 @@ class CarMesh:
 
     Attributes:
         vertices: (V, 3) float64 metres; triangles: (T, 3) int32, outward-facing.
-        part: (T,) int8 per triangle: 0 body, 1 wheel, 2 mirror.
+        part: (T,) int8 per triangle: 0 body, 1 wheel, 2 mirror, 3 bumper.
         dims: (l, w, h) of the box the mesh fits, metres.
     """
 
@@ -81,13 +96,14 @@ def sample_dims(rng: np.random.Generator) -> tuple[float, float, float]:
 def _style_for(h: float, l: float, rng: np.random.Generator) -> str:
     """Body style, weighted by what the box suggests (tall → SUV / van, long → sedan / wagon)."""
     w = {"sedan": 3.0, "hatchback": 3.0, "wagon": 2.0, "coupe": 1.0, "suv": 1.0, "van": 0.5,
-         "pickup": 0.5}
+         "pickup": 0.5, "sports": 0.6, "mpv": 0.7, "crossover": 1.5, "micro": 0.5}
     if h > 1.65:
-        w.update(suv=4.0, van=2.5, pickup=1.5, coupe=0.2, sedan=1.0)
+        w.update(suv=4.0, van=2.5, pickup=1.5, coupe=0.2, sedan=1.0, sports=0.05, mpv=2.0,
+                 crossover=3.0)
     if h < 1.42:
-        w.update(suv=0.2, van=0.05, coupe=2.5)
+        w.update(suv=0.2, van=0.05, coupe=2.5, sports=2.0, mpv=0.2, crossover=0.3)
     if l < 3.6:
-        w.update(hatchback=6.0, wagon=0.5, pickup=0.1, sedan=1.0)
+        w.update(hatchback=6.0, wagon=0.5, pickup=0.1, sedan=1.0, micro=3.0, sports=0.2)
     names = list(w)
     p = np.array([w[n] for n in names])
     return names[rng.choice(len(names), p=p / p.sum())]
@@ -110,24 +126,31 @@ def generate_car(seed: int, dims: tuple[float, float, float] | None = None,
     l, w, h = dims if dims is not None else sample_dims(rng)
     style = style or _style_for(h, l, rng)
     prof = np.array(STYLES[style], dtype=np.float64)
-    prof[1:-1, 0] += rng.uniform(-0.02, 0.02, len(prof) - 2)
-    prof[:, 1] = np.clip(prof[:, 1] + rng.uniform(-0.03, 0.03, len(prof)), 0.35, 1.0)
+    prof[1:-1, 0] += rng.uniform(-0.025, 0.025, len(prof) - 2)
+    # proportions: a monotone warp moves hood, cabin and tail along the length (|a·π| < 1)
+    warp = rng.uniform(-0.06, 0.06)
+    prof[:, 0] = prof[:, 0] + warp * np.sin(np.pi * prof[:, 0])
+    prof[:, 1] = np.clip(prof[:, 1] + rng.uniform(-0.04, 0.04, len(prof)), 0.33, 1.0)
+    prof[[0, -1], 1] = np.clip(prof[[0, -1], 1] + rng.uniform(-0.06, 0.06, 2), 0.33, 0.62)
     prof[np.argmax(prof[:, 1]), 1] = 1.0  # the roof touches the box top
     prof[:, 0] = np.maximum.accumulate(prof[:, 0])
 
     mirrors = rng.random() < 0.7
     mirror_out = 0.07 if mirrors else 0.0
     half_w = w / 2 - mirror_out
-    clearance = rng.uniform(0.10, 0.15) * h
-    belt = rng.uniform(0.5, 0.62)
-    tumble = rng.uniform(0.12, 0.28)
-    boxy = rng.uniform(2.6, 4.5)  # superellipse exponent of the sections
-    corner = rng.uniform(0.7, 0.85)  # plan-view width left at the bumpers
-    r_wheel = float(np.clip(rng.uniform(0.2, 0.24) * h, 0.28, 0.42))
-    t_wheel = rng.uniform(0.18, 0.24)
-    wheelbase = rng.uniform(0.57, 0.64) * l
-    x_mid = rng.uniform(-0.03, 0.02) * l  # wheelbase centre (front overhang differs from rear)
+    tall = style in ("suv", "van", "pickup", "crossover", "mpv")
+    clearance = rng.uniform(0.12, 0.2) * h if tall else rng.uniform(0.07, 0.15) * h
+    belt = rng.uniform(0.48, 0.64)
+    tumble = rng.uniform(0.08, 0.32)
+    boxy = rng.uniform(2.4, 5.0)  # superellipse exponent of the sections
+    corner = rng.uniform(0.62, 0.88)  # plan-view width left at the bumpers
+    rounded = rng.uniform(0.74, 0.88)  # where along each half-length the ends start to round
+    r_wheel = float(np.clip(rng.uniform(0.18, 0.27) * h, 0.26, 0.45))
+    t_wheel = rng.uniform(0.17, 0.26)
+    wheelbase = rng.uniform(0.55, 0.66) * l
+    x_mid = rng.uniform(-0.04, 0.03) * l  # wheelbase centre (front overhang differs from rear)
     wheel_x = (x_mid - wheelbase / 2, x_mid + wheelbase / 2)
+    bumpers = rng.random() < 0.6
     z0 = -h / 2
 
     # cross-sections, denser towards the bumpers
@@ -135,7 +158,7 @@ def generate_car(seed: int, dims: tuple[float, float, float] | None = None,
     u = np.sign(s) * np.abs(s) ** 0.8
     xs = u * l / 2
     top = z0 + h * np.interp((xs + l / 2) / l, prof[:, 0], prof[:, 1])
-    end = np.clip((np.abs(u) - 0.82) / 0.18, 0.0, 1.0)
+    end = np.clip((np.abs(u) - rounded) / (1.0 - rounded), 0.0, 1.0)
     bottom = z0 + clearance + (0.35 * clearance + 0.04 * h) * end**2
     plan = 1.0 - (1.0 - corner) * (1.0 - np.sqrt(np.clip(1.0 - end**2, 0.0, 1.0)))
 
@@ -183,6 +206,22 @@ def generate_car(seed: int, dims: tuple[float, float, float] | None = None,
             parts_v.append(v)
             parts_t.append(t)
             kinds.append(np.full(len(t), 2, np.int8))
+    if bumpers:
+        # a band at each end, proud of the rounded body: the rear and front faces lidar sees
+        depth = rng.uniform(0.06, 0.12)
+        tall_b = rng.uniform(0.12, 0.2) * h
+        for sign in (-1, 1):
+            i_e = 0 if sign < 0 else nx - 1
+            z_lo = bottom[i_e] + 0.01
+            z_hi = min(z_lo + tall_b, z0 + h * 0.5)
+            y_half = min(half_w * (corner + 0.5 * (1.0 - corner)), w / 2 - 0.02)
+            x_in, x_out = sign * (l / 2 - depth - 0.15), sign * l / 2
+            lo = (min(x_in, x_out), -y_half, z_lo)
+            hi = (max(x_in, x_out), y_half, z_hi)
+            v, t = _box(lo, hi)
+            parts_v.append(v)
+            parts_t.append(t)
+            kinds.append(np.full(len(t), 3, np.int8))
     offs = np.cumsum([0] + [len(v) for v in parts_v[:-1]])
     vertices = np.concatenate(parts_v)
     triangles = np.concatenate([t + o for t, o in zip(parts_t, offs)]).astype(np.int32)
@@ -262,7 +301,7 @@ def ground_truth_points(car: CarMesh, n: int = 2048, seed: int = 0) -> np.ndarra
 
     rng = np.random.default_rng(seed)
     pts = []
-    kinds = (0, 1, 2) if (car.part == 2).any() else (0, 1)
+    kinds = tuple(int(k) for k in np.unique(car.part))
     for k in kinds:
         v, t = car.parts(k)
         others = [car.parts(o) for o in kinds if o != k]
