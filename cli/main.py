@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 
 from kittishape.errors import UserError
+from kittishape.model.config import PRESETS
 
 
 class _Group(click.Group):
@@ -252,17 +253,28 @@ def make_data(out, n_train, n_val, n_test, seed, workers, dense, quiet) -> None:
 @click.option("--steps", type=click.IntRange(1), required=True)
 @click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True)
 @click.option("--lr", type=float, default=1e-3, show_default=True)
-@click.option("--preset", type=click.Choice(["cpu", "paper", "tiny"]), default="cpu",
-              show_default=True, help="Layer widths (stage 1 only; later stages inherit).")
+@click.option("--preset", type=click.Choice(sorted(PRESETS)), default="cpu512",
+              show_default=True, help="Network config (stage 1 only; later stages inherit).")
 @click.option("--kind", type=click.Choice(["mix", "lidar", "depth"]), default="mix",
               show_default=True, help="Partial views to train on.")
+@click.option("--error", type=click.Choice(["mix", "none", "kitti", "paper"]), default="mix",
+              show_default=True, help="Pose error of the inputs: a KITTI-like tracker, the "
+              "paper's +-20 deg / +-0.1 disturbance, none, or the mixture of the three.")
+@click.option("--frames", type=click.IntRange(1, 16), default=None,
+              help="Frames per training sequence [default: 1 in stages 1-2, 5 in stage 3].")
+@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto",
+              show_default=True, help="auto: bf16 autocast where this CPU has AMX / "
+              "AVX512-BF16 (or on CUDA), else fp32.")
 @click.option("--init", type=click.Path(path_type=Path), default=None,
               help="Weights to start from [default for stages 2, 3: the previous stage's].")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
+@click.option("--until", type=click.IntRange(1), default=None,
+              help="Stop after this step (checkpointed; rerun to go on). The learning-rate "
+              "schedule still spans --steps.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--quiet", "-q", is_flag=True)
-def train(stage, data, run_dir, steps, batch_size, lr, preset, kind, init, device, seed, quiet
-          ) -> None:
+def train(stage, data, run_dir, steps, batch_size, lr, preset, kind, error, frames, precision,
+          init, device, until, seed, quiet) -> None:
     """Train one stage of the temporal completion network (resumes from RUN/stageK.ckpt)."""
     from kittishape.train import TrainConfig
     from kittishape.train import train as run_train
@@ -274,7 +286,9 @@ def train(stage, data, run_dir, steps, batch_size, lr, preset, kind, init, devic
                             "or pass --init")
     out = run_train(TrainConfig(data=str(data), run=str(run_dir), stage=stage, steps=steps,
                                 batch_size=batch_size, lr=lr, preset=preset, kind=kind,
-                                seed=seed, init=str(init) if init else None, device=device),
+                                error=error, frames=frames, precision=precision, seed=seed,
+                                init=str(init) if init else None, device=device,
+                                until=until),
                     quiet=quiet)
     click.echo(f"stage {stage} weights -> {out}")
 
@@ -312,7 +326,7 @@ def evaluate(data, weights, out, shapes, draws, frames, kind, seed, quiet) -> No
 @cli.command()
 @click.option("--weights", type=click.Path(path_type=Path), default=None,
               help="[default: the shipped weights]")
-@click.option("--preset", type=click.Choice(["cpu", "paper", "tiny"]), default=None,
+@click.option("--preset", type=click.Choice(sorted(PRESETS)), default=None,
               help="Benchmark an untrained network of this preset instead of weights.")
 @click.option("--root", type=click.Path(path_type=Path), default=None,
               help="KITTI tracking root for the reading + cropping benchmark.")
@@ -344,7 +358,7 @@ def benchmark(weights, preset, root, seq, tracks, batches, model) -> None:
 
 @cli.command("model-info")
 @click.option("--weights", type=click.Path(path_type=Path), default=None)
-@click.option("--preset", type=click.Choice(["cpu", "paper", "tiny"]), default=None)
+@click.option("--preset", type=click.Choice(sorted(PRESETS)), default=None)
 def model_info(weights, preset) -> None:
     """Print the network's config, parameter count per part and FLOPs per object."""
     import json
@@ -360,7 +374,6 @@ def model_info(weights, preset) -> None:
 
 def _load_net(weights, preset):
     if preset is not None:
-        from kittishape.model.config import PRESETS
         from kittishape.model.network import TemporalCompletionNet
 
         return TemporalCompletionNet(PRESETS[preset]).eval()

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from kittishape.model.network import TemporalCompletionNet, TrackState
+from kittishape.model.network import TemporalCompletionNet, TrackState, typical_box
 
 
 def model_flops(net: TemporalCompletionNet, batch: int = 1) -> int:
@@ -17,11 +17,12 @@ def model_flops(net: TemporalCompletionNet, batch: int = 1) -> int:
 
     x = torch.rand(batch, net.cfg.n_points, 3, dtype=next(net.parameters()).dtype) - 0.5
     states = [TrackState() for _ in range(batch)]
+    box = typical_box(batch) if net.cfg.box_input else None
     with torch.no_grad():
-        net.step(states, x)
-        net.step(states, x)  # the window is populated from here on
+        net.step(states, x, box=box)
+        net.step(states, x, box=box)  # the window is populated from here on
         with FlopCounterMode(display=False) as fc:
-            net.step(states, x)
+            net.step(states, x, box=box)
     return int(fc.get_total_flops())
 
 
@@ -47,12 +48,13 @@ def time_step(net: TemporalCompletionNet, batch: int, dtype: torch.dtype, reps: 
     """Milliseconds per object of an online step (window full) at a batch size."""
     x = (torch.rand(batch, net.cfg.n_points, 3) - 0.5).to(dtype)
     states = [TrackState() for _ in range(batch)]
+    box = typical_box(batch) if net.cfg.box_input else None
     with torch.no_grad():
         for _ in range(2):
-            net.step(states, x)
+            net.step(states, x, box=box)
         t = time.perf_counter()
         for _ in range(reps):
-            net.step(states, x)
+            net.step(states, x, box=box)
     return (time.perf_counter() - t) / reps / batch * 1e3
 
 

@@ -3,10 +3,12 @@
 1. ``stage 1``: alignment + completion (T-Nets, encoders, GRU, decoder) on single frames;
    loss α·L_emd + L_huber + β·CD(P_r, gt) + λ_f·‖I − AAᵀ‖².
 2. ``stage 2``: the refinement network on single frames, stage 1 frozen; β·CD(P_f, gt) + γ·L_lap.
-3. ``stage 3``: the whole pipeline on 3-frame sequences (BPTT through the GRU, sliding window),
-   every per-frame term plus β_t·CD between consecutive outputs.
+3. ``stage 3``: the whole pipeline on sequences of ``frames`` views (BPTT through the GRU,
+   sliding window), every per-frame term plus β_t·CD between consecutive outputs.
 
-Checkpoints (``RUN/stageK.ckpt``) make every stage resumable; the loss log is ``RUN/loss.csv``.
+Checkpoints (``RUN/stageK.ckpt``) make every stage resumable, exactly: the batch of every step
+is a function of (seed, step) alone, so a resumed run sees the same batches and gives the same
+losses as an uninterrupted one. The loss log is ``RUN/loss.csv``.
 """
 
 from __future__ import annotations
@@ -53,11 +55,21 @@ class TrainConfig:
     lr: float = 1e-3
     preset: str = "cpu"
     kind: str = "mix"
+    error: str = "mix"  # pose-error model of the inputs (kittishape.sim.pose_error)
+    frames: int | None = None  # sequence length (default: 1 in stages 1-2, 5 in stage 3)
+    precision: str = "auto"  # bf16 autocast where the CPU has AMX / AVX512-BF16 (or CUDA)
     seed: int = 0
     init: str | None = None  # weights of the previous stage
     ckpt_every: int = 50
     log_every: int = 10
     device: str = "auto"
+    until: int | None = None  # stop (checkpointed) after this step; the schedule spans `steps`
+
+    @property
+    def n_frames(self) -> int:
+        if self.frames is not None:
+            return self.frames
+        return 5 if self.stage == 3 else 1
 
 
 def frame_losses(out, batch: dict, t: int, w: LossWeights,
@@ -87,6 +99,30 @@ def _device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
+
+
+def use_bf16(precision: str, dev: torch.device) -> bool:
+    """bf16 autocast: ``bf16`` forces it, ``auto`` uses it where bf16 matmuls are fast here
+    (CUDA, or a CPU with AMX / AVX512-BF16; without them bf16 is ~100x slower on the CPU)."""
+    if precision == "fp32":
+        return False
+    if precision == "bf16" or dev.type == "cuda":
+        return True
+    from kittishape.bench import bf16_is_fast
+
+    return bf16_is_fast()
+
+
+def batch_for_step(ds: SimCarsDataset, step: int, batch_size: int, seed: int
+                   ) -> dict[str, torch.Tensor]:
+    """The batch of training step ``step``: epoch e = step // steps-per-epoch is a seeded
+    permutation of the data (and the dataset's per-epoch draws of views and pose errors)."""
+    per_epoch = max(len(ds) // batch_size, 1)
+    epoch, k = divmod(step, per_epoch)
+    order = np.random.default_rng([seed, epoch]).permutation(len(ds))
+    ds.epoch = epoch
+    items = [ds[int(i)] for i in order[k * batch_size:(k + 1) * batch_size]]
+    return {key: torch.stack([it[key] for it in items]) for key in items[0]}
 
 
 def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = False) -> Path:
@@ -122,9 +158,11 @@ def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = 
         step, elapsed = ck["step"], ck.get("elapsed", 0.0)
         if not quiet:
             print(f"resuming stage {cfg.stage} at step {step}", file=sys.stderr)
-    n_frames = 3 if cfg.stage == 3 else 1
+    n_frames = cfg.n_frames
+    bf16 = use_bf16(cfg.precision, dev)
     ds = SimCarsDataset(Path(cfg.data), "train", n_frames=n_frames,
-                        n_points=net.cfg.n_points, kind=cfg.kind, seed=cfg.seed)
+                        n_points=net.cfg.n_points, kind=cfg.kind, seed=cfg.seed,
+                        error=cfg.error)
     log_path = run / "loss.csv"
     new_log = not log_path.is_file()
     log = open(log_path, "a", newline="")
@@ -132,20 +170,13 @@ def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = 
     if new_log:
         writer.writerow(["stage", "step", "loss", "emd", "huber", "cd_r", "cd_f", "lap",
                          "temporal", "lr", "seconds"])
-    rng = np.random.default_rng([cfg.seed, step])
-    batches = None
     t_start = time.perf_counter() - elapsed
-    while step < cfg.steps:
-        if batches is None:
-            ds.epoch = step
-            batches = ds.iter_batches(cfg.batch_size, shuffle=True, rng=rng)
-        try:
-            batch = next(batches)
-        except StopIteration:
-            batches = None
-            continue
+    last = min(cfg.steps, cfg.until) if cfg.until is not None else cfg.steps
+    while step < last:
+        batch = batch_for_step(ds, step, cfg.batch_size, cfg.seed)
         batch = {k: v.to(dev) for k, v in batch.items()}
-        terms = _sequence_loss(net, batch, n_frames, weights, cfg.stage)
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
+            terms = _sequence_loss(net, batch, n_frames, weights, cfg.stage)
         loss = sum(terms.values())
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -167,10 +198,10 @@ def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = 
                 print(f"stage {cfg.stage} step {step}/{cfg.steps} loss {loss:.4f} "
                       + " ".join(f"{k} {v:.4f}" for k, v in terms.items())
                       + f" [{el:.0f} s]", file=sys.stderr)
-        if step % cfg.ckpt_every == 0 or step == cfg.steps:
+        if step % cfg.ckpt_every == 0 or step == last:
             _checkpoint(ckpt_path, net, opt, sched, step, time.perf_counter() - t_start)
             save_weights(net, out_path, _info(cfg, weights, step, time.perf_counter() - t_start,
-                                              dev))
+                                              dev, bf16))
     log.close()
     return out_path
 
@@ -185,7 +216,8 @@ def _sequence_loss(net, batch, n_frames, w: LossWeights, stage: int) -> dict[str
         if past_t is not None and past_t.shape[1] < net.cfg.window - 1:
             pad = net.cfg.window - 1 - past_t.shape[1]
             past_t = torch.cat([past_t[:, :1].expand(-1, pad, -1, -1), past_t], 1)
-        out = net(batch["partial"][:, t], hidden, past_t, refine=refine)
+        out = net(batch["partial"][:, t], hidden, past_t, refine=refine,
+                  box=batch["box"][:, t])
         for k, v in frame_losses(out, batch, t, w, stage).items():
             totals[k] = totals.get(k, 0.0) + v / n_frames
         if stage == 3 and prev is not None:
@@ -209,10 +241,12 @@ def _checkpoint(path: Path, net, opt, sched, step: int, elapsed: float) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def _info(cfg: TrainConfig, w: LossWeights, step: int, seconds: float, dev) -> dict:
+def _info(cfg: TrainConfig, w: LossWeights, step: int, seconds: float, dev, bf16: bool
+          ) -> dict:
     hw = torch.cuda.get_device_name(0) if dev.type == "cuda" else (
         f"CPU ({torch.get_num_threads()} threads)")
     return {"stage": cfg.stage, "steps": step, "train_config": asdict(cfg),
+            "precision": "bf16 autocast" if bf16 else "fp32",
             "loss_weights": asdict(w), "seconds": round(seconds, 1), "hardware": hw,
             "date": time.strftime("%Y-%m-%d"), "torch": torch.__version__}
 

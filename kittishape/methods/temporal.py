@@ -64,12 +64,20 @@ class TemporalMethod(CompletionMethod):
 
     def step(self, states: list[TrackState], frames: list[NormalisedFrame]) -> list[Completion]:
         x = torch.as_tensor(np.stack([f.points for f in frames]), device=self.device)
-        return self.complete(states, x.to(self.dtype))
+        box = np.array([[f.row.l, f.row.w, f.row.h] for f in frames], np.float64)
+        box /= np.array([f.scale for f in frames])[:, None]
+        return self.complete(states, x.to(self.dtype), torch.as_tensor(box, dtype=torch.float32))
 
-    def complete(self, states: list[TrackState], x: torch.Tensor) -> list[Completion]:
-        """(B, N, 3) inputs of ``len(states)`` tracklets → completions (states updated)."""
+    def complete(self, states: list[TrackState], x: torch.Tensor,
+                 box: torch.Tensor | None = None) -> list[Completion]:
+        """(B, N, 3) inputs of ``len(states)`` tracklets → completions (states updated).
+
+        ``box`` (B, 3): the tracker boxes' l, w, h / diagonal (read by networks with
+        ``box_input``; ignored by the others).
+        """
+        box = box.to(self.device) if box is not None and self.net.cfg.box_input else None
         out = self.net.step(states, x.to(self.device, self.dtype), refine=self.refine,
-                            temporal=self.temporal)
+                            temporal=self.temporal, box=box)
         pts = out.final.float().cpu().numpy()
         rot = out.rotation.double().cpu().numpy()
         tr = out.translation.double().cpu().numpy()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 
 @dataclass(frozen=True)
@@ -31,6 +31,7 @@ class ModelConfig:
     graph_k: int = 8
     gcn_widths: tuple[int, ...] = (64, 64, 64)
     max_offset: float = 0.05  # GCN displacement bound (normalised units)
+    box_input: bool = False  # the tracker box's l, w, h / diagonal join the shape code
     extra: dict = field(default_factory=dict)
 
     @property
@@ -63,3 +64,5 @@ PRESETS = {
                         dec_widths=(32,), n_control=16, n_coarse=112, ball_k=4, n_fe=64,
                         fe_widths=(8,), refine_widths=(16,), graph_k=4, gcn_widths=(16, 16)),
 }
+# the cpu widths on 512 input points, reading the tracker box's l, w, h (the shipped v2 weights)
+PRESETS["cpu512"] = replace(PRESETS["cpu"], n_points=512, n_fe=256, box_input=True)

@@ -57,12 +57,12 @@ class MultiResolutionEncoder(nn.Module):
         self.tnets = nn.ModuleList(AlignTNet(cfg.tnet_widths, cfg.tnet_fc)
                                    for _ in range(cfg.n_resolutions))
         self.encoders = nn.ModuleList(ResolutionEncoder(cfg) for _ in range(cfg.n_resolutions))
-        c = cfg.enc_widths2[-1]
-        self.reduce = PointMLP((c * cfg.n_resolutions, cfg.code_dim, cfg.code_dim),
-                               last_act=False)
+        c = cfg.enc_widths2[-1] * cfg.n_resolutions + (3 if cfg.box_input else 0)
+        self.reduce = PointMLP((c, cfg.code_dim, cfg.code_dim), last_act=False)
 
-    def forward(self, points: torch.Tensor) -> EncoderOutput:
-        """points (B, N, 3), disturbed input in the tracker's normalised frame."""
+    def forward(self, points: torch.Tensor, box: torch.Tensor | None = None) -> EncoderOutput:
+        """points (B, N, 3), disturbed input in the tracker's normalised frame; box (B, 3) the
+        tracker box's l, w, h / diagonal (used when ``cfg.box_input``)."""
         b, n, _ = points.shape
         # nested FPS N → N/2 → N/4 equals prefixes of one FPS order (see ops.fps)
         order = self.fps_order(points)
@@ -79,6 +79,10 @@ class MultiResolutionEncoder(nn.Module):
             aligned.append(a)
             fts.append(m)
             codes.append(code)
+        if self.cfg.box_input:
+            if box is None:
+                raise ValueError("this network reads the tracker box's l, w, h: pass box (B, 3)")
+            codes.append(box.to(codes[0].dtype))
         return EncoderOutput(idx, rots, transs, aligned, fts, self.reduce(torch.cat(codes, -1)),
                              order)
 

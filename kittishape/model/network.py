@@ -15,6 +15,14 @@ from kittishape.model.refine import Refiner
 from kittishape.model.temporal import ShapeGRU
 from kittishape.ops.fps import gather_points
 
+# l, w, h / diagonal of KITTI's mean car (3.90 × 1.62 × 1.51 m): benchmarks and examples
+TYPICAL_BOX = (0.870, 0.362, 0.337)
+
+
+def typical_box(batch: int) -> torch.Tensor:
+    """(batch, 3) the mean KITTI car's normalised box, for inputs that come without a box."""
+    return torch.tensor([TYPICAL_BOX]).expand(batch, 3).clone()
+
 
 @dataclass
 class TrackState:
@@ -55,7 +63,8 @@ class TemporalCompletionNet(nn.Module):
 
     def forward(self, partial: torch.Tensor, hidden: torch.Tensor | None = None,
                 past: torch.Tensor | None = None, past_valid: torch.Tensor | None = None,
-                refine: bool = True, temporal: bool = True) -> NetOutput:
+                refine: bool = True, temporal: bool = True,
+                box: torch.Tensor | None = None) -> NetOutput:
         """One online step for a batch of tracklets.
 
         Args:
@@ -65,8 +74,9 @@ class TemporalCompletionNet(nn.Module):
                 None: none yet.
             past_valid: (B, W-1) bool; invalid slots (a young tracklet) take this frame.
             refine: run stage 2. temporal: False ignores memory and window (the ablation).
+            box: (B, 3) the tracker box's l, w, h / diagonal (networks with ``box_input``).
         """
-        enc = self.encoder(partial)
+        enc = self.encoder(partial, box)
         code, h = self.gru(enc.code, hidden if temporal else None)
         coarse = self.decoder(code.to(partial.dtype)).float()
         # FPS of P_align⁰ = FPS of the input (rigid), so its FPS order serves: control points
@@ -90,11 +100,12 @@ class TemporalCompletionNet(nn.Module):
 
     @torch.no_grad()
     def step(self, states: list[TrackState], partial: torch.Tensor, refine: bool = True,
-             temporal: bool = True) -> NetOutput:
+             temporal: bool = True, box: torch.Tensor | None = None) -> NetOutput:
         """Batched online step over tracklets, updating each ``states[b]`` in place.
 
         Args:
             partial: (B, N, 3), frame b belongs to the tracklet of ``states[b]``.
+            box: (B, 3) the tracker boxes' l, w, h / diagonal (networks with ``box_input``).
         """
         dev = partial.device
         b, n = partial.shape[0], self.cfg.n_fe
@@ -116,7 +127,8 @@ class TemporalCompletionNet(nn.Module):
                     if win:
                         past[i, j] = win[0].to(dev)
                         valid[i, j] = True
-        out = self.forward(partial, hidden, past, valid, refine=refine, temporal=temporal)
+        out = self.forward(partial, hidden, past, valid, refine=refine, temporal=temporal,
+                           box=box)
         for i, s in enumerate(states):
             if temporal:
                 s.hidden = out.hidden[:, i].detach().float().cpu()

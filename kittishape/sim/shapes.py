@@ -5,9 +5,9 @@ closed wheels, optional closed mirrors and optional closed bumpers, in the metri
 (x forward, y left, z up, origin at the box centre) and exactly inside its ``l × w × h`` box.
 Beyond the style's side profile, each car draws its own proportions (hood and roof positions by
 a monotone warp of the profile), roof and nose heights, how much of each end is rounded, plan-view
-taper, section squareness, tumblehome, ride height, wheel size and track, and bumpers. Dimensions are drawn from a
-normal fit to the per-track ``h w l`` of every Car in KITTI's 21 tracking training sequences
-(:data:`KITTI_CAR_DIMS`, refit by ``kittishape sim-dims``).
+taper, section squareness, tumblehome, ride height, wheel size and track, and bumpers.
+Dimensions are drawn from a normal fit to the per-track ``h w l`` of every Car in KITTI's 21
+tracking training sequences (:data:`KITTI_CAR_DIMS`, refit by ``kittishape sim-dims``).
 """
 
 from __future__ import annotations

@@ -1,0 +1,103 @@
+"""Pose-error models of the training data, and training that resumes exactly."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+from kittishape.sim.pose_error import observe, rotation_angle, yaw_of
+
+
+def _car_view(n: int = 400, seed: int = 0) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """Points on the faces of a 4 × 1.7 × 1.5 m box, true normalised frame; its gt."""
+    rng = np.random.default_rng(seed)
+    dims = (4.0, 1.7, 1.5)
+    half = np.array(dims) / 2
+    p = rng.uniform(-1, 1, (n, 3)) * half
+    face = rng.integers(0, 3, n)
+    p[np.arange(n), face] = np.sign(p[np.arange(n), face]) * half[face]
+    d = np.linalg.norm(dims)
+    return (p / d).astype(np.float32), (p / d).astype(np.float32), dims
+
+
+def test_no_error_without_crop_is_the_identity():
+    v, gt, dims = _car_view()
+    ob = observe([v, v], gt, dims, "none", np.random.default_rng(0), 256, crop=None)
+    np.testing.assert_allclose(ob.partial, ob.aligned, atol=1e-7)
+    np.testing.assert_allclose(ob.rot, np.tile(np.eye(3), (2, 1, 1)), atol=1e-7)
+    assert ob.scale == 1.0
+    np.testing.assert_allclose(ob.box[0], np.array(dims) / np.linalg.norm(dims), rtol=1e-6)
+
+
+@pytest.mark.parametrize("model", ["kitti", "paper"])
+def test_alignment_undoes_the_error_exactly(model):
+    v, gt, dims = _car_view()
+    ob = observe([v] * 4, gt, dims, model, np.random.default_rng(1), 512)
+    rec = np.einsum("tij,tnj->tni", ob.rot, ob.partial) + ob.trans[:, None]
+    np.testing.assert_allclose(rec, ob.aligned, atol=1e-5)
+    # the canonical frame is scaled by the tracker diagonal: the truth shrinks by 1 / scale
+    np.testing.assert_allclose(ob.gt, gt / ob.scale, rtol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(ob.box, axis=1), 1.0, rtol=1e-5)
+
+
+def test_kitti_error_statistics():
+    """Yaw-only rotations of ~1.5 deg, centre errors of ~0.1 m, a few % of size error."""
+    v, gt, dims = _car_view(200)
+    yaws, centres, scales = [], [], []
+    for s in range(200):
+        ob = observe([v], gt, dims, "kitti", np.random.default_rng(s), 64)
+        yaws.append(np.degrees(yaw_of(ob.rot[0])))
+        assert np.degrees(rotation_angle(ob.rot[0].astype(np.float64))) == pytest.approx(
+            abs(yaws[-1]), abs=1e-2)  # a rotation about z only
+        centres.append(np.linalg.norm(ob.trans[0]) * ob.diag)
+        scales.append(ob.scale)
+    assert 1.0 < np.std(yaws) < 2.0
+    assert 0.05 < np.mean(centres) < 0.2
+    assert 0.005 < np.std(scales) < 0.05
+
+
+def test_paper_disturbance_bounds():
+    v, gt, dims = _car_view()
+    ob = observe([v] * 20, gt, dims, "paper", np.random.default_rng(2), 64)
+    assert (np.degrees(rotation_angle(ob.rot)) <= 20.0 * np.sqrt(3) + 1e-3).all()
+    t_e = -np.einsum("tji,tj->ti", ob.rot, ob.trans)  # the translation that was applied
+    assert (np.abs(t_e) <= 0.1 + 1e-6).all()
+    assert ob.scale == 1.0
+
+
+def test_crop_cuts_by_the_tracker_box_and_drops_ground():
+    v, gt, dims = _car_view(300)
+    d = np.linalg.norm(dims)
+    far = np.array([[3.0, 0.0, 0.0]]) / d  # 1 m beyond the front: outside box + margin
+    low = np.array([[0.0, 0.0, -0.72]]) / d  # 3 cm above the bottom: ground the crop drops
+    ob = observe([np.concatenate([v, far, low]).astype(np.float32)], gt, dims, "none",
+                 np.random.default_rng(0), 512)
+    obs = ob.observed[0] * ob.diag
+    assert len(obs) <= 300
+    assert obs[:, 0].max() <= dims[0] / 2 + 0.1 + 1e-6
+    assert obs[:, 2].min() >= -dims[2] / 2 + 0.1 - 1e-6
+
+
+def _losses(path) -> dict[int, float]:
+    with open(path) as f:
+        return {int(r["step"]): float(r["loss"]) for r in csv.DictReader(f)}
+
+
+def test_training_resumes_exactly(tmp_path):
+    from kittishape.datasets.simcars import write_split
+    from kittishape.train import TrainConfig, train
+
+    data = tmp_path / "data"
+    write_split(data, "train", 4)
+    base = dict(data=str(data), stage=1, batch_size=2, preset="tiny", ckpt_every=2,
+                log_every=1, precision="fp32", device="cpu")
+    train(TrainConfig(run=str(tmp_path / "a"), steps=4, **base), quiet=True)
+    train(TrainConfig(run=str(tmp_path / "b"), steps=4, until=2, **base), quiet=True)
+    train(TrainConfig(run=str(tmp_path / "b"), steps=4, **base), quiet=True)  # resumes at 2
+    a, b = _losses(tmp_path / "a" / "loss.csv"), _losses(tmp_path / "b" / "loss.csv")
+    assert sorted(b) == [1, 2, 3, 4]
+    for step in (3, 4):
+        assert b[step] == pytest.approx(a[step], rel=1e-6)
+    assert a[4] != a[3]  # the steps see different batches
