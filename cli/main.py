@@ -112,7 +112,11 @@ def complete(seq, root, split, tracks, out, method, weights, batch_size, min_sco
 
     cons = pd.read_csv(summary.out_dir / "consistency.csv")
     if not quiet:
+        from kittishape.fidelity import format_fidelity, summarise_fidelity
+
         click.echo(format_summary(summarise({method: cons})))
+        fid = pd.read_csv(summary.out_dir / "fidelity.csv")
+        click.echo(format_fidelity(summarise_fidelity({method: fid})))
     click.echo(f"{summary.frames_completed} frame(s) of {summary.tracklets} tracklet(s) "
                f"completed -> {summary.out_dir}")
 
@@ -134,29 +138,42 @@ def _resolve_root(root: Path | None, seq: int, quiet: bool) -> Path:
 @click.option("--save/--no-save", default=True, show_default=True,
               help="Rewrite consistency.csv in each run folder.")
 def consistency(run_dirs, seq, save) -> None:
-    """Recompute and print the inter-frame consistency (CD ×10⁴ per pair) of finished runs.
+    """Recompute and print the inter-frame consistency (CD ×10⁴ per pair) and the fidelity of
+    finished runs.
 
     RUN_DIR is a results folder (results/accumulate) or one sequence in it (results/raw/0012);
-    give several to compare methods.
+    give several to compare methods. Fidelity: observed crop → output (mean squared NN distance
+    / box diagonal², ×10⁴); future: frame t+5's observed crop (its own box) → output of t.
     """
     import pandas as pd
 
     from kittishape.consistency import consistency_table, format_summary, summarise
+    from kittishape.fidelity import fidelity_table, format_fidelity, summarise_fidelity
     from kittishape.formats.atomic import atomic_write_text
 
-    tables = {}
+    tables, fids = {}, {}
     for rd in run_dirs:
         seq_dirs = _seq_dirs(rd, seq)
-        parts = []
+        parts, fparts = [], []
         for sd in seq_dirs:
             t = consistency_table(sd)
+            f, note = fidelity_table(sd)
+            if note:
+                click.echo(f"kittishape: note: {note}", err=True)
             if save:
                 atomic_write_text(sd / "consistency.csv", t.to_csv(index=False,
                                                                    float_format="%.6g"))
+                atomic_write_text(sd / "fidelity.csv", f.to_csv(index=False, float_format="%.6g"))
             parts.append(t)
-        tables[_run_name(rd, seq_dirs, tables)] = pd.concat(parts, ignore_index=True)
+            fparts.append(f)
+        name = _run_name(rd, seq_dirs, tables)
+        tables[name] = pd.concat(parts, ignore_index=True)
+        fids[name] = pd.concat(fparts, ignore_index=True)
     click.echo("CD x1e4 between consecutive outputs (groups of 5 frames)")
     click.echo(format_summary(summarise(tables)))
+    click.echo("\nFidelity x1e4 (mean squared NN distance / box diagonal^2): observed crop -> "
+               "output; future: crop of frame t+5 (own box) -> output of t")
+    click.echo(format_fidelity(summarise_fidelity(fids)))
 
 
 def _seq_dirs(rd: Path, seq: int | None) -> list[Path]:

@@ -6,12 +6,15 @@ Results layout (``OUT/SSSS/``)::
     run.json               counts and timings of the last run
     frames.csv             one row per track and frame: status, input points, boxes, files
     consistency.csv        CD between consecutive outputs, groups of 5 (the paper's Table I)
+    fidelity.csv           per completed frame: fidelity and future fidelity (kittishape.fidelity)
     refined_tracks.txt     the refined boxes, AB3DMOT data_0 layout
                            (frames.csv also holds the predicted alignment: align_r* is the
                            rotation vector [rad], align_t* the translation [normalised units],
                            canonical = R · tracker_normalised + t)
     TTTT/FFFFFF.ply        completed shape, normalised canonical object frame
     TTTT/FFFFFF_velo.ply   the same shape in the velodyne frame (refined pose)
+    TTTT/FFFFFF_obs.ply    the frame's observed crop (distinct points), normalised tracker-box
+                           frame (what fidelity compares the output with)
     TTTT/track.json        written last for a tracklet: marks it finished (reruns skip it)
 
 Tracklets are streamed frame by frame in sequence order; at each frame the boxes of all live
@@ -258,6 +261,8 @@ class CompletionPipeline:
         d = self._track_dir(tl)
         name = f"{nf.frame:06d}"
         write_ply(d / f"{name}.ply", comp.points, ("kittishape normalised canonical object frame",))
+        write_ply(d / f"{name}_obs.ply", nf.observed,
+                  ("kittishape observed crop, normalised tracker-box frame",))
         velo = nf.to_velo(comp.to_tracker_frame())
         write_ply(d / f"{name}_velo.ply", velo, ("kittishape velodyne frame",))
         if ego is not None and nf.frame < len(ego):
@@ -314,6 +319,11 @@ class CompletionPipeline:
         cons = consistency_table(self.out_dir, df)
         atomic_write_text(self.out_dir / "consistency.csv",
                           cons.to_csv(index=False, float_format="%.6g"))
+        from kittishape.fidelity import fidelity_table
+
+        fid, _ = fidelity_table(self.out_dir, df)
+        atomic_write_text(self.out_dir / "fidelity.csv", fid.to_csv(index=False,
+                                                                    float_format="%.6g"))
         lines = []
         for r in df[df.status == "ok"].itertuples():
             row = TrackRow(int(r.frame), int(r.track_id), self.cfg.classes[0], r.h, r.w, r.l,

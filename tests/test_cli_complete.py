@@ -102,7 +102,7 @@ def test_batch_size_does_not_change_outputs(tiny_root: Path, tmp_path: Path):
                   "--method", "accumulate", "--batch-size", bs, "-q", "--min-points", 1)
         assert res.exit_code == 0, res.output
         outs.append(sorted((p.relative_to(o), p.read_bytes()) for p in o.rglob("*.ply")))
-    assert outs[0] == outs[1] and len(outs[0]) == 16
+    assert outs[0] == outs[1] and len(outs[0]) == 24  # .ply, _velo.ply, _obs.ply
 
 
 def _err(*args) -> tuple[int, str]:

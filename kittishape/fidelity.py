@@ -1,0 +1,183 @@
+"""Ground-truth-free accuracy: how well each output explains what the lidar saw.
+
+Consistency alone is won by a constant output (a template pasted into every box), so real data
+also gets two fidelity figures, per completed frame, for every method (``raw`` and ``accumulate``
+included), from the files a run writes:
+
+- **fidelity** of frame t: the one-sided mean squared nearest-neighbour distance from the frame's
+  observed crop points to the frame's output, in the velodyne frame, divided by the box
+  diagonal², ×10⁴. The output in the velodyne frame is ``_velo.ply`` = ``M_box · (s · R⁻¹(p −
+  t))`` and the observed points are ``M_box · (s · q)``; ``M_box`` is rigid, so the distance over
+  ``s`` equals the distance between ``q`` (``TTTT/FFFFFF_obs.ply``, the crop in the tracker box's
+  normalised frame) and ``R⁻¹(p − t)`` (the canonical output ``FFFFFF.ply`` taken back through
+  the alignment in ``frames.csv``). It is computed that way, so no dataset is needed. For
+  ``temporal`` the output carries the predicted alignment, so fidelity also rewards a correct pose.
+  Zero for any output that contains the observed points (``raw`` by construction).
+- **future fidelity** of frame t: the observed points of frame t + 5 (sequence frame number, same
+  tracklet; skipped when that frame is absent or was not completed), in the normalised frame of
+  frame t + 5's own tracker box, to the output of frame t in its canonical normalised frame. Pose
+  changes between t and t + 5 are taken out by the tracker's boxes. It asks whether the
+  completion predicts the sides of the car seen later, which an observation alone cannot.
+
+Nearest-neighbour distances use :func:`kittishape.ops.knn.nn_sq_dist` (float64).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from kittishape.boxes import rotvec_to_matrix
+from kittishape.errors import UserError
+from kittishape.formats.ply import read_ply
+from kittishape.ops.knn import nn_sq_dist
+
+FUTURE = 5  # future fidelity looks this many frames ahead
+COLUMNS = ["track_id", "tracklet", "frame", "n_observed", "fidelity_x1e4", "future_frame",
+           "future_fidelity_x1e4"]
+
+
+def nn_sq(query: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """(N,) squared distance from every point of ``query`` (N, 3) to its nearest in ``ref``
+    (M, 3), float64."""
+    q = torch.as_tensor(np.asarray(query, np.float64).reshape(1, -1, 3))
+    r = torch.as_tensor(np.asarray(ref, np.float64).reshape(1, -1, 3))
+    if q.shape[1] == 0 or r.shape[1] == 0:
+        return np.full(q.shape[1], np.nan)
+    return nn_sq_dist(q, r)[0].numpy()
+
+
+def fidelity(observed: np.ndarray, output: np.ndarray) -> float:
+    """One-sided mean squared NN distance from ``observed`` to ``output`` ×10⁴.
+
+    Both (N, 3) / (M, 3) in the same normalised frame (metres / box diagonal). NaN if either
+    cloud is empty.
+    """
+    d = nn_sq(observed, output)
+    return float(1e4 * d.mean()) if len(d) else float("nan")
+
+
+def obs_name(ply: str) -> str:
+    """``TTTT/FFFFFF.ply`` → ``TTTT/FFFFFF_obs.ply`` (the observed crop written beside it)."""
+    return ply[: -len(".ply")] + "_obs.ply" if ply.endswith(".ply") else ply + "_obs.ply"
+
+
+def to_tracker_frame(points: np.ndarray, rotvec: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Canonical output → the tracker box's normalised frame: R⁻¹(p − t), float64.
+
+    Args:
+        points: (M, 3) canonical normalised frame.
+        rotvec: (3,) the alignment's rotation vector (``align_r*`` in ``frames.csv``).
+        t: (3,) its translation (``align_t*``).
+    """
+    r = rotvec_to_matrix(np.nan_to_num(np.asarray(rotvec, float)))
+    return (np.asarray(points, np.float64) - np.nan_to_num(np.asarray(t, float))) @ r
+
+
+def alignment_of(row) -> tuple[np.ndarray, np.ndarray]:
+    """(rotvec, translation) of a ``frames.csv`` row (NaN → identity)."""
+    rv = np.array([getattr(row, f"align_r{a}", np.nan) for a in "xyz"], float)
+    t = np.array([getattr(row, f"align_t{a}", np.nan) for a in "xyz"], float)
+    return np.nan_to_num(rv), np.nan_to_num(t)
+
+
+def read_frames(seq_dir: Path) -> pd.DataFrame:
+    """``frames.csv`` of a sequence's results folder (UserError if it is not one)."""
+    p = Path(seq_dir) / "frames.csv"
+    if not p.is_file():
+        raise UserError(f"{seq_dir}: no frames.csv (not a finished kittishape run)")
+    return pd.read_csv(p, dtype={"tracklet": str, "ply": str, "ply_velo": str},
+                       keep_default_na=True)
+
+
+def fidelity_table(seq_dir: Path, frames: pd.DataFrame | None = None
+                   ) -> tuple[pd.DataFrame, str | None]:
+    """Fidelity and future fidelity of every completed frame of one sequence's results folder.
+
+    Returns:
+        The table (:data:`COLUMNS`, one row per completed frame; NaN where a figure cannot be
+        computed) and a one-line note when the run has no observed crops (made before
+        ``_obs.ply`` files were written), else None.
+    """
+    seq_dir = Path(seq_dir)
+    if frames is None:
+        frames = read_frames(seq_dir)
+    ok = frames[frames.status == "ok"].sort_values(["tracklet", "frame"])
+    rows: list[dict] = []
+    n_missing = 0
+    for key, g in ok.groupby("tracklet", sort=False):
+        recs, missing = _tracklet_rows(seq_dir, str(key), list(g.itertuples()))
+        rows += recs
+        n_missing += missing
+    table = pd.DataFrame(rows, columns=COLUMNS)
+    note = None
+    if n_missing:
+        note = (f"{seq_dir}: {n_missing} completed frame(s) have no observed crop (*_obs.ply: "
+                "run made before they were written); their fidelity is left empty")
+    return table, note
+
+
+def _tracklet_rows(seq_dir: Path, key: str, recs: list) -> tuple[list[dict], int]:
+    """Fidelity rows of one tracklet's completed frames (in frame order), and how many frames
+    have no observed crop."""
+    by_frame = {int(r.frame): r for r in recs}
+    cache: dict[int, np.ndarray | None] = {}
+
+    def observed(f: int) -> np.ndarray | None:
+        if f not in cache:
+            p = seq_dir / obs_name(str(by_frame[f].ply))
+            cache[f] = read_ply(p) if p.is_file() else None
+        return cache[f]
+
+    rows, n_missing = [], 0
+    for r in recs:
+        f = int(r.frame)
+        out_path = seq_dir / str(r.ply)
+        if not out_path.is_file():
+            raise UserError(f"{out_path}: listed in frames.csv but missing")
+        out = read_ply(out_path)
+        o = observed(f)
+        fid = fut = np.nan
+        fut_frame = f + FUTURE if (f + FUTURE) in by_frame else None
+        if o is None:
+            n_missing += 1
+        else:
+            fid = fidelity(o, to_tracker_frame(out, *alignment_of(r)))
+        if fut_frame is not None and (of := observed(fut_frame)) is not None:
+            fut = fidelity(of, out)
+        rows.append({"track_id": int(r.track_id), "tracklet": key, "frame": f,
+                     "n_observed": int(r.n_points), "fidelity_x1e4": fid,
+                     "future_frame": np.nan if fut_frame is None else fut_frame,
+                     "future_fidelity_x1e4": fut})
+        cache.pop(f, None)  # frame f - 5, the only one looking ahead to f, is done
+    return rows, n_missing
+
+
+def summarise_fidelity(tables: dict[str, pd.DataFrame]) -> pd.DataFrame:
+    """Mean fidelity and future fidelity (×10⁴) per run, with the frame counts behind them."""
+    out = {}
+    for name, t in tables.items():
+        out[name] = {
+            "fidelity": t.fidelity_x1e4.mean() if len(t) else np.nan,
+            "frames": int(t.fidelity_x1e4.notna().sum()),
+            "future": t.future_fidelity_x1e4.mean() if len(t) else np.nan,
+            "future_frames": int(t.future_fidelity_x1e4.notna().sum()),
+        }
+    return pd.DataFrame.from_dict(out, orient="index")
+
+
+def format_fidelity(summary: pd.DataFrame) -> str:
+    """The fidelity summary as a fixed-width text table."""
+    w = max([12, *(len(str(i)) for i in summary.index)])
+    head = (f"{'run':<{w}}{'fidelity':>10}{'frames':>8}{'future(t+' + str(FUTURE) + ')':>14}"
+            f"{'frames':>8}")
+    lines = [head, "-" * len(head)]
+    for name, r in summary.iterrows():
+        fid = "" if np.isnan(r["fidelity"]) else f"{r['fidelity']:.2f}"
+        fut = "" if np.isnan(r["future"]) else f"{r['future']:.2f}"
+        lines.append(f"{name!s:<{w}}{fid:>10}{int(r['frames']):8d}{fut:>14}"
+                     f"{int(r['future_frames']):8d}")
+    return "\n".join(lines)
