@@ -205,6 +205,50 @@ def _run_name(rd: Path, seq_dirs: list[Path], taken: dict) -> str:
 
 
 @cli.command()
+@click.argument("run_dirs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--seq", type=int, default=None, help="Sequence (if RUN_DIR holds several).")
+@click.option("--track", default=None,
+              help="Track id (all its tracklets) or tracklet key (1954.1): the tracklet figure "
+                   "[without: the scene figure; with --compare: the track most completed].")
+@click.option("--frame", type=click.IntRange(0), default=None,
+              help="Frame of the scene figure [default: the one with the most completed cars].")
+@click.option("--compare", is_flag=True, help="RUN_DIRs are runs (methods) to show side by side "
+                                              "on one track.")
+@click.option("--frames", "n_frames", type=click.IntRange(1, 12), default=None,
+              help="Frames shown as shapes [default: 5; 4 with --compare].")
+@click.option("--out", type=click.Path(path_type=Path), default=None,
+              help="PNG to write [default: RUN_DIR/SSSS/report/{scene_FFFFFF,track_ID,"
+                   "compare_ID}.png].")
+@click.option("--overwrite", is_flag=True, help="Replace an existing PNG.")
+@click.option("--quiet", "-q", is_flag=True, help="No notes.")
+def report(run_dirs, seq, track, frame, compare, n_frames, out, overwrite, quiet) -> None:
+    """Draw a finished run as a PNG: a tracklet (observed vs completed shapes, tracker vs
+    refined boxes, per-frame points / consistency / fidelity / CD to truth), the scene at a
+    frame (bird's-eye view, every completed car over the scan), or with --compare several runs
+    on one track."""
+    from kittishape.report import write_report
+
+    if compare and len(run_dirs) < 2:
+        raise UserError("--compare needs two or more RUN_DIRs")
+    if not compare and len(run_dirs) > 1:
+        raise UserError(f"{len(run_dirs)} RUN_DIRs given: one, or several with --compare")
+    if frame is not None and (compare or track is not None):
+        raise UserError("--frame is for the scene figure (without --track or --compare)")
+    seq_dirs = []
+    for rd in run_dirs:
+        found = _seq_dirs(rd, seq)
+        if len(found) > 1:
+            raise UserError(f"{rd} holds sequences {', '.join(p.name for p in found)}: "
+                            "pass --seq")
+        seq_dirs.append(found[0])
+    path, what, notes = write_report(seq_dirs, track, frame, compare, n_frames, out, overwrite)
+    if not quiet:
+        for n in notes:
+            click.echo(f"kittishape: note: {n}", err=True)
+    click.echo(f"{what} -> {path}")
+
+
+@cli.command()
 @click.option("--seq", type=int, required=True, help="Sequence number to write (17 -> 0017).")
 @click.option("--out", "root", type=click.Path(path_type=Path), required=True,
               help="KITTI root to write (ROOT/training/...).")
@@ -453,22 +497,15 @@ def sim_dims(label_dir) -> None:
 @click.option("--seed", type=int, default=0, show_default=True)
 def gallery(out, count, seed) -> None:
     """Render a gallery PNG of generated cars (3/4 views, wheels dark, mirrors red)."""
-    import numpy as np
-
-    from kittishape.render import render_mesh, tile, write_png
-    from kittishape.sim.shapes import generate_car
-
-    palette = np.array([[0.55, 0.62, 0.75], [0.15, 0.15, 0.15], [0.8, 0.3, 0.3]])
-    images, styles = [], []
-    for k in range(count):
-        car = generate_car(seed + k)
-        images.append(render_mesh(car.vertices, car.triangles, colors=palette[car.part]))
-        styles.append(car.style)
-    write_png(out, tile(images, 6))
     from collections import Counter
 
-    click.echo(f"{count} cars -> {out}: " + ", ".join(f"{k} {v}" for k, v in
-                                                      sorted(Counter(styles).items())))
+    from kittishape.render import gallery_figure, save_png
+    from kittishape.sim.shapes import generate_car
+
+    cars = [generate_car(seed + k) for k in range(count)]
+    save_png(gallery_figure(cars, 6), out)
+    click.echo(f"{count} cars -> {out}: " + ", ".join(
+        f"{k} {v}" for k, v in sorted(Counter(c.style for c in cars).items())))
 
 
 def main() -> None:

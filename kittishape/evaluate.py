@@ -151,7 +151,7 @@ def evaluate(cfg: EvalConfig, quiet: bool = False) -> dict[str, pd.DataFrame]:
 def write_results(tables: dict[str, pd.DataFrame], out: Path) -> list[Path]:
     """CSV per table and a PNG plot of CD over frames."""
     from kittishape.formats.atomic import atomic_write_text
-    from kittishape.render import line_plot, write_png
+    from kittishape.render import line_plot, save_png
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -162,10 +162,9 @@ def write_results(tables: dict[str, pd.DataFrame], out: Path) -> list[Path]:
         paths.append(p)
     fr = tables["frames"]
     series = {f"{m} ({i})": fr.loc[(m, i)].dropna().to_numpy() for m, i in fr.index}
-    write_png(out / "cd_over_frames.png", line_plot(series, xlabel="frame", ylabel="CD x1e4"))
-    # the plot carries no font: its legend (colour swatches, top to bottom) is listed here
-    atomic_write_text(out / "cd_over_frames.txt", "CD x1e4 over frames; legend top to bottom:\n"
-                      + "\n".join(f"{k + 1}. {name}" for k, name in enumerate(series)) + "\n")
+    save_png(line_plot(series, xlabel="frame of the sequence", ylabel="CD ×10⁴ to ground truth",
+                       title="Per-frame CD, held-out simulated cars", logy=True),
+             out / "cd_over_frames.png")
     paths.append(out / "cd_over_frames.png")
     return paths
 
