@@ -120,3 +120,21 @@ def test_evaluation_plot(tmp_path: Path):
     assert_drawn(tmp_path / "cd_over_frames.png", png_size(tmp_path / "cd_over_frames.png"))
     assert png_size(tmp_path / "cd_over_frames.png") == (800, 450)
     assert paths[-1].name == "cd_over_frames.png"
+
+
+def test_real_0012_fidelity_and_scene(tmp_path: Path):
+    from tests.conftest import AB3DMOT, TRACKING, need
+
+    need(TRACKING / "training" / "velodyne" / "0012")
+    out = tmp_path / "raw"
+    code, text = _cli("complete", "--seq", 12, "--root", TRACKING, "--tracks",
+                      AB3DMOT / "data_0", "--method", "raw", "--frames", "0:12", "--out", out, "-q")
+    assert code == 0, text
+    fid = pd.read_csv(out / "0012" / "fidelity.csv")
+    # crops on 0012 have fewer than 2048 points: raw's output contains them all
+    assert len(fid) > 0 and np.allclose(fid.fidelity_x1e4, 0.0, atol=1e-6)
+    fut = fid.dropna(subset=["future_fidelity_x1e4"])
+    assert (fut.future_frame == fut.frame + 5).all() and (fut.future_fidelity_x1e4 > 0).all()
+    code, text = _cli("report", out, "--frame", 5, "--out", tmp_path / "s.png")
+    assert code == 0, text
+    assert_drawn(tmp_path / "s.png", scene_figure_size())
