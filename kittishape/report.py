@@ -289,7 +289,11 @@ def _metric(ax, title: str, ylabel: str, marks: list[int], log: bool = False) ->
     for f in marks:
         ax.axvline(f, color="0.7", ls=":", lw=0.8)
     if log:
+        from matplotlib.ticker import FuncFormatter, NullFormatter
+
         ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.yaxis.set_minor_formatter(NullFormatter())
 
 
 def _spans_decades(v) -> bool:
