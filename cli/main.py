@@ -113,7 +113,11 @@ def complete(seq, root, split, tracks, out, method, weights, batch_size, min_sco
 
     cons = pd.read_csv(summary.out_dir / "consistency.csv")
     if not quiet:
+        from kittishape.fidelity import format_fidelity, summarise_fidelity
+
         click.echo(format_summary(summarise({method: cons})))
+        fid = pd.read_csv(summary.out_dir / "fidelity.csv")
+        click.echo(format_fidelity(summarise_fidelity({method: fid})))
     click.echo(f"{summary.frames_completed} frame(s) of {summary.tracklets} tracklet(s) "
                f"completed -> {summary.out_dir}")
 
@@ -135,29 +139,42 @@ def _resolve_root(root: Path | None, seq: int, quiet: bool) -> Path:
 @click.option("--save/--no-save", default=True, show_default=True,
               help="Rewrite consistency.csv in each run folder.")
 def consistency(run_dirs, seq, save) -> None:
-    """Recompute and print the inter-frame consistency (CD ×10⁴ per pair) of finished runs.
+    """Recompute and print the inter-frame consistency (CD ×10⁴ per pair) and the fidelity of
+    finished runs.
 
     RUN_DIR is a results folder (results/accumulate) or one sequence in it (results/raw/0012);
-    give several to compare methods.
+    give several to compare methods. Fidelity: observed crop → output (mean squared NN distance
+    / box diagonal², ×10⁴); future: frame t+5's observed crop (its own box) → output of t.
     """
     import pandas as pd
 
     from kittishape.consistency import consistency_table, format_summary, summarise
+    from kittishape.fidelity import fidelity_table, format_fidelity, summarise_fidelity
     from kittishape.formats.atomic import atomic_write_text
 
-    tables = {}
+    tables, fids = {}, {}
     for rd in run_dirs:
         seq_dirs = _seq_dirs(rd, seq)
-        parts = []
+        parts, fparts = [], []
         for sd in seq_dirs:
             t = consistency_table(sd)
+            f, note = fidelity_table(sd)
+            if note:
+                click.echo(f"kittishape: note: {note}", err=True)
             if save:
                 atomic_write_text(sd / "consistency.csv", t.to_csv(index=False,
                                                                    float_format="%.6g"))
+                atomic_write_text(sd / "fidelity.csv", f.to_csv(index=False, float_format="%.6g"))
             parts.append(t)
-        tables[_run_name(rd, seq_dirs, tables)] = pd.concat(parts, ignore_index=True)
+            fparts.append(f)
+        name = _run_name(rd, seq_dirs, tables)
+        tables[name] = pd.concat(parts, ignore_index=True)
+        fids[name] = pd.concat(fparts, ignore_index=True)
     click.echo("CD x1e4 between consecutive outputs (groups of 5 frames)")
     click.echo(format_summary(summarise(tables)))
+    click.echo("\nFidelity x1e4 (mean squared NN distance / box diagonal^2): observed crop -> "
+               "output; future: crop of frame t+5 (own box) -> output of t")
+    click.echo(format_fidelity(summarise_fidelity(fids)))
 
 
 def _seq_dirs(rd: Path, seq: int | None) -> list[Path]:
@@ -186,6 +203,50 @@ def _run_name(rd: Path, seq_dirs: list[Path], taken: dict) -> str:
     while name in taken:
         name = f"{name}'"
     return name
+
+
+@cli.command()
+@click.argument("run_dirs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--seq", type=int, default=None, help="Sequence (if RUN_DIR holds several).")
+@click.option("--track", default=None,
+              help="Track id (all its tracklets) or tracklet key (1954.1): the tracklet figure "
+                   "[without: the scene figure; with --compare: the track most completed].")
+@click.option("--frame", type=click.IntRange(0), default=None,
+              help="Frame of the scene figure [default: the one with the most completed cars].")
+@click.option("--compare", is_flag=True, help="RUN_DIRs are runs (methods) to show side by side "
+                                              "on one track.")
+@click.option("--frames", "n_frames", type=click.IntRange(1, 12), default=None,
+              help="Frames shown as shapes [default: 5; 4 with --compare].")
+@click.option("--out", type=click.Path(path_type=Path), default=None,
+              help="PNG to write [default: RUN_DIR/SSSS/report/{scene_FFFFFF,track_ID,"
+                   "compare_ID}.png].")
+@click.option("--overwrite", is_flag=True, help="Replace an existing PNG.")
+@click.option("--quiet", "-q", is_flag=True, help="No notes.")
+def report(run_dirs, seq, track, frame, compare, n_frames, out, overwrite, quiet) -> None:
+    """Draw a finished run as a PNG: a tracklet (observed vs completed shapes, tracker vs
+    refined boxes, per-frame points / consistency / fidelity / CD to truth), the scene at a
+    frame (bird's-eye view, every completed car over the scan), or with --compare several runs
+    on one track."""
+    from kittishape.report import write_report
+
+    if compare and len(run_dirs) < 2:
+        raise UserError("--compare needs two or more RUN_DIRs")
+    if not compare and len(run_dirs) > 1:
+        raise UserError(f"{len(run_dirs)} RUN_DIRs given: one, or several with --compare")
+    if frame is not None and (compare or track is not None):
+        raise UserError("--frame is for the scene figure (without --track or --compare)")
+    seq_dirs = []
+    for rd in run_dirs:
+        found = _seq_dirs(rd, seq)
+        if len(found) > 1:
+            raise UserError(f"{rd} holds sequences {', '.join(p.name for p in found)}: "
+                            "pass --seq")
+        seq_dirs.append(found[0])
+    path, what, notes = write_report(seq_dirs, track, frame, compare, n_frames, out, overwrite)
+    if not quiet:
+        for n in notes:
+            click.echo(f"kittishape: note: {n}", err=True)
+    click.echo(f"{what} -> {path}")
 
 
 @cli.command()
@@ -449,23 +510,15 @@ def sim_dims(label_dir) -> None:
 @click.option("--seed", type=int, default=0, show_default=True)
 def gallery(out, count, seed) -> None:
     """Render a gallery PNG of generated cars (3/4 views, wheels dark, mirrors red)."""
-    import numpy as np
-
-    from kittishape.render import render_mesh, tile, write_png
-    from kittishape.sim.shapes import generate_car
-
-    palette = np.array([[0.55, 0.62, 0.75], [0.15, 0.15, 0.15], [0.8, 0.3, 0.3],
-                        [0.35, 0.38, 0.45]])
-    images, styles = [], []
-    for k in range(count):
-        car = generate_car(seed + k)
-        images.append(render_mesh(car.vertices, car.triangles, colors=palette[car.part]))
-        styles.append(car.style)
-    write_png(out, tile(images, 6))
     from collections import Counter
 
-    click.echo(f"{count} cars -> {out}: " + ", ".join(f"{k} {v}" for k, v in
-                                                      sorted(Counter(styles).items())))
+    from kittishape.render import gallery_figure, save_png
+    from kittishape.sim.shapes import generate_car
+
+    cars = [generate_car(seed + k) for k in range(count)]
+    save_png(gallery_figure(cars, 6), out)
+    click.echo(f"{count} cars -> {out}: " + ", ".join(
+        f"{k} {v}" for k, v in sorted(Counter(c.style for c in cars).items())))
 
 
 def main() -> None:
