@@ -68,7 +68,8 @@ def gallery_figure(cars: list, cols: int = 6) -> Figure:
     titled with its style and ``l × w × h`` in metres."""
     rows = (len(cars) + cols - 1) // cols
     fig = new_figure(2.4 * cols, 1.6 * rows + 0.4)
-    fig.suptitle(f"{len(cars)} procedural cars (kittishape.sim.shapes): body, wheels, mirrors")
+    fig.suptitle(f"{len(cars)} procedural cars (kittishape.sim.shapes): body, wheels, mirrors, "
+                 "bumpers")
     for k, car in enumerate(cars):
         ax = fig.add_subplot(rows, cols, k + 1, projection="3d")
         draw_mesh(ax, car.vertices, car.triangles, PART_COLORS[car.part])
