@@ -30,13 +30,15 @@ class TemporalMethod(CompletionMethod):
     Args:
         precision: ``fp32`` or ``bf16`` (weights and activations cast to bfloat16: AMX matmuls).
         refine / temporal: the ablations (no stage 2; no memory and window).
+        align_iters: T-Net passes (>1: each T-Net re-aligns its own output; see the encoder).
     """
 
     name = "temporal"
 
     def __init__(self, net: TemporalCompletionNet, info: dict | None = None,
                  precision: str = "fp32", device: str = "cpu", refine: bool = True,
-                 temporal: bool = True, weights: Path | None = None) -> None:
+                 temporal: bool = True, weights: Path | None = None,
+                 align_iters: int = 1) -> None:
         self.precision, self.device = precision, torch.device(device)
         self.dtype = torch.bfloat16 if precision == "bf16" else torch.float32
         self.net = net.to(self.device, self.dtype).eval()
@@ -44,6 +46,8 @@ class TemporalMethod(CompletionMethod):
         self.info = info or {}
         self.refine, self.temporal = refine, temporal
         self.weights = weights
+        self.align_iters = align_iters
+        self.net.encoder.align_iters = align_iters
 
     @classmethod
     def from_weights(cls, path: Path | None = None, precision: str = "fp32",
@@ -56,7 +60,8 @@ class TemporalMethod(CompletionMethod):
 
     def config(self) -> dict:
         return {"method": self.name, "weights": str(self.weights), "refine": self.refine,
-                "temporal": self.temporal, "model": self.net.cfg.to_dict(),
+                "temporal": self.temporal, "align_iters": self.align_iters,
+                "model": self.net.cfg.to_dict(),
                 "trained": {k: self.info.get(k) for k in ("stage", "steps", "date")}}
 
     def new_state(self, seed: int) -> TrackState:

@@ -51,9 +51,17 @@ class EncoderOutput:
 
 
 class MultiResolutionEncoder(nn.Module):
+    """Per resolution: T-Net alignment, then the PCN-style encoder; codes reduced to S_final.
+
+    ``align_iters`` > 1 applies each T-Net again to its own aligned output and composes the
+    alignments (an inference-time choice: the T-Nets are trained on the mixture of no error,
+    tracker error and the paper's disturbance, so they also see small residuals).
+    """
+
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
+        self.align_iters = 1
         self.tnets = nn.ModuleList(AlignTNet(cfg.tnet_widths, cfg.tnet_fc)
                                    for _ in range(cfg.n_resolutions))
         self.encoders = nn.ModuleList(ResolutionEncoder(cfg) for _ in range(cfg.n_resolutions))
@@ -73,6 +81,10 @@ class MultiResolutionEncoder(nn.Module):
         for cloud, tnet, enc in zip(clouds, self.tnets, self.encoders):
             r, t = tnet(cloud)
             a = cloud.float() @ r.transpose(1, 2) + t[:, None]
+            for _ in range(self.align_iters - 1):
+                r2, t2 = tnet(a.to(points.dtype))
+                r, t = r2 @ r, (r2 @ t[:, :, None])[:, :, 0] + t2
+                a = cloud.float() @ r.transpose(1, 2) + t[:, None]
             code, m = enc(a.to(points.dtype))
             rots.append(r)
             transs.append(t)
