@@ -47,7 +47,9 @@ def cli() -> None:
 
 
 @cli.command()
-@click.option("--seq", type=int, required=True, help="Sequence number (17 means 0017).")
+@click.option("--seq", "seq_spec", required=True, metavar="SEQS",
+              help="Sequence(s): 12 (0012), a range 0-20, a list 1,4,12, or 'all' (every "
+                   "sequence with scans under the root; with no root, the embedded default).")
 @click.option("--root", type=click.Path(path_type=Path), default=None,
               help="KITTI tracking root holding training/ and testing/ "
                    "[default: $KITTISHAPE_ROOT, else the embedded simulated sequences].")
@@ -57,11 +59,12 @@ def cli() -> None:
               help="AB3DMOT results (data_0 folder or SSSS.txt, or a trk_withid_0 folder), or "
                    "'gt' for label_02 [default: <root>/<split>/tracker/data_0].")
 @click.option("--out", type=click.Path(path_type=Path), default=None,
-              help="Results folder [default: results/<method>].")
+              help="Results folder, one SSSS/ per sequence [default: results/<method>].")
 @click.option("--method", type=click.Choice(["temporal", "accumulate", "raw"]),
               default="temporal", show_default=True)
 @click.option("--weights", type=click.Path(path_type=Path), default=None,
-              help="Network weights (.safetensors) [default: the shipped weights].")
+              help="Network weights (.safetensors) [default: $KITTISHAPE_WEIGHTS, else the "
+                   "shipped weights].")
 @click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True,
               help="Frames of concurrent tracklets completed per forward pass.")
 @click.option("--min-score", type=float, default=None,
@@ -71,8 +74,9 @@ def cli() -> None:
               help="Only frames A..B-1.")
 @click.option("--class", "classes", multiple=True, default=("Car",), show_default=True,
               help="Object type(s) to complete.")
-@click.option("--points", "n_points", type=click.IntRange(16), default=2048, show_default=True,
-              help="Input points per frame (crops are resampled to this).")
+@click.option("--points", "n_points", type=click.IntRange(16), default=None,
+              help="Input points per frame (crops are resampled to this) [default: the "
+                   "network's input size for temporal, else 2048].")
 @click.option("--margin", type=click.FloatRange(0), default=0.1, show_default=True,
               help="Box enlargement per side for cropping, metres.")
 @click.option("--ground", type=click.FloatRange(0), default=0.1, show_default=True,
@@ -83,46 +87,110 @@ def cli() -> None:
               help="A track missing for more frames restarts its temporal state.")
 @click.option("--precision", type=click.Choice(["fp32", "bf16"]), default="fp32",
               show_default=True, help="Network arithmetic (bf16 is faster on AMX CPUs).")
-@click.option("--overwrite", is_flag=True, help="Replace an existing run in the results folder.")
+@click.option("--workers", type=click.IntRange(1), default=1, show_default=True,
+              help="Run sequences in parallel on a Dask LocalCluster of this many processes "
+                   "(1: serial, no Dask).")
+@click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
+              help="Send the work to an existing Dask cluster instead (docs/batch.md).")
+@click.option("--group-frames", type=click.IntRange(0), default=4000, show_default=True,
+              help="Cut a long sequence into units of work of about this many tracked boxes "
+                   "(0: one unit per sequence).")
+@click.option("--strict", is_flag=True,
+              help="An unreadable or corrupt scan fails its sequence instead of being recorded "
+                   "as bad_scan.")
+@click.option("--overwrite", is_flag=True, help="Replace existing runs in the results folder.")
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--quiet", "-q", is_flag=True, help="No progress bar or notes.")
-def complete(seq, root, split, tracks, out, method, weights, batch_size, min_score, frames,
-             classes, n_points, margin, ground, min_points, max_gap, precision, overwrite, seed,
-             quiet) -> None:
-    """Complete every tracked car of a sequence, frame by frame.
+@click.option("--quiet", "-q", is_flag=True, help="No progress bar, notes or tables.")
+def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, min_score, frames,
+             classes, n_points, margin, ground, min_points, max_gap, precision, workers,
+             scheduler, group_frames, strict, overwrite, seed, quiet) -> None:
+    """Complete every tracked car of one or many sequences, frame by frame.
 
     Writes OUT/SSSS/TTTT/FFFFFF.ply (normalised canonical frame), FFFFFF_velo.ply (velodyne
-    frame), frames.csv, consistency.csv and refined_tracks.txt.
+    frame), frames.csv, consistency.csv and refined_tracks.txt per sequence, and
+    OUT/summary.csv. A bad scan is recorded (bad_scan) and the run goes on; a sequence that
+    cannot be read fails and the others go on. Exit status: 0 all done, 1 a sequence failed,
+    2 a usage error.
     """
+    import pandas as pd
+
+    from kittishape.batch import (
+        EMBEDDED_DEFAULT_SEQS,
+        BatchOptions,
+        available_sequences,
+        format_summary_table,
+        parse_seqs,
+        run_batch,
+    )
     from kittishape.consistency import format_summary, summarise
     from kittishape.frames import CropConfig
-    from kittishape.pipeline import CompletionPipeline, PipelineConfig
+    from kittishape.pipeline import PipelineConfig
 
-    root = _resolve_root(root, seq, quiet)
+    root = root or _env_root()
+    if root is None:
+        seqs = parse_seqs(seq_spec, lambda: list(EMBEDDED_DEFAULT_SEQS))
+        root = _resolve_root(None, seqs[0], quiet)
+        for s in seqs[1:]:
+            _resolve_root(None, s, quiet)
+    else:
+        if not root.is_dir():
+            raise UserError(f"KITTI root not found: {root}")
+        if not (root / split).is_dir():
+            raise UserError(f"no '{split}' folder under {root}")
+        seqs = parse_seqs(seq_spec, lambda: available_sequences(root, split))
+        absent = [s for s in seqs if not (root / split / "velodyne" / f"{s:04d}").is_dir()]
+        if absent:
+            raise UserError(f"sequence {_seq_list(absent)} not found: no folder "
+                            f"{root / split / 'velodyne' / f'{absent[0]:04d}'}"
+                            + (f" (and {len(absent) - 1} more)" if len(absent) > 1 else ""))
+    if tracks is not None and tracks != "gt" and not Path(tracks).exists():
+        raise UserError(f"track file or folder not found: {tracks}")
     out = out or Path("results") / method
     cfg = PipelineConfig(
-        seq=seq, root=str(root), split=split, tracks=tracks, out=str(out), method=method,
+        seq=seqs[0], root=str(root), split=split, tracks=tracks, out=str(out), method=method,
         weights=str(weights) if weights else None, batch_size=batch_size, min_score=min_score,
         frames=frames, seed=seed, classes=tuple(classes), max_gap=max_gap, n_out=2048,
         precision=precision,
-        crop=CropConfig(n_points=n_points, margin=margin, ground=ground, min_points=min_points),
+        crop=CropConfig(margin=margin, ground=ground, min_points=min_points),
     )
-    summary = CompletionPipeline(cfg, quiet=quiet, overwrite=overwrite).run()
-    import pandas as pd
-
-    cons = pd.read_csv(summary.out_dir / "consistency.csv")
+    opts = BatchOptions(workers=workers, scheduler=scheduler, strict=strict, overwrite=overwrite,
+                        quiet=quiet, group_frames=group_frames)
+    result = run_batch(cfg, seqs, opts, points=n_points)
+    done = [o for o in result.outcomes if o.summary is not None]
     if not quiet:
-        click.echo(format_summary(summarise({method: cons})))
-    click.echo(f"{summary.frames_completed} frame(s) of {summary.tracklets} tracklet(s) "
-               f"completed -> {summary.out_dir}")
+        cons = [pd.read_csv(o.summary.out_dir / "consistency.csv") for o in done
+                if (o.summary.out_dir / "consistency.csv").is_file()]
+        if cons:
+            click.echo(format_summary(summarise({method: pd.concat(cons, ignore_index=True)})))
+        click.echo(format_summary_table(result))
+    completed = sum(o.summary.frames_completed for o in done)
+    tracklets = sum(o.summary.tracklets for o in done)
+    if len(seqs) == 1 and done:
+        click.echo(f"{completed} frame(s) of {tracklets} tracklet(s) completed -> "
+                   f"{done[0].summary.out_dir}")
+    else:
+        click.echo(f"{len(done)} of {len(seqs)} sequence(s) written, {len(result.failed)} "
+                   f"failed; {completed} frame(s) of {tracklets} tracklet(s) completed -> {out} "
+                   "(summary.csv)")
+    if result.failed:
+        sys.exit(1)
+
+
+def _seq_list(seqs: list[int]) -> str:
+    return ", ".join(f"{s:04d}" for s in seqs[:5]) + (", ..." if len(seqs) > 5 else "")
+
+
+def _env_root() -> Path | None:
+    env = os.environ.get("KITTISHAPE_ROOT")
+    return Path(env) if env else None
 
 
 def _resolve_root(root: Path | None, seq: int, quiet: bool) -> Path:
     if root is not None:
         return root
-    env = os.environ.get("KITTISHAPE_ROOT")
-    if env:
-        return Path(env)
+    env = _env_root()
+    if env is not None:
+        return env
     from kittishape.sim.embedded import embedded_root
 
     return embedded_root(seq, quiet=quiet)

@@ -16,28 +16,40 @@ Results layout (``OUT/SSSS/``)::
 
 Tracklets are streamed frame by frame in sequence order; at each frame the boxes of all live
 tracklets are cropped from one scan read and completed in batches of ``batch_size``.
+
+:meth:`CompletionPipeline.run` is four steps, which a batch run (``kittishape.batch``) also calls
+one by one, in other processes: :meth:`~CompletionPipeline.prepare` (tracks, method, output
+folder, what is left to do), :meth:`~CompletionPipeline.stream` (some or all of the pending
+tracklets), :meth:`~CompletionPipeline.finish` (tables from every ``track.json``, ``run.json``).
+
+Frame statuses in ``frames.csv``: ``ok`` (completed), ``too_few_points`` (crop below
+``--min-points``), ``no_scan`` (no scan file for a tracked frame), ``bad_scan`` (the scan is
+unreadable or corrupt; ``reason`` says why). Only ``ok`` frames change a tracklet's state.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import shutil
-import sys
 import time
 import zlib
 from collections import defaultdict
+from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from kittishape import progress
 from kittishape.boxes import matrix_to_rotvec, rect_pose_to_box
 from kittishape.datasets.kitti_tracking import KittiTrackingSequence
-from kittishape.errors import UserError
-from kittishape.formats.atomic import atomic_write_text
-from kittishape.formats.kitti import TrackRow, format_track_line
+from kittishape.errors import BadScanError, NoTracksError, UserError
+from kittishape.formats.atomic import atomic_write_text, remove_stale_temps
+from kittishape.formats.kitti import TrackRow, format_track_line, read_text
 from kittishape.formats.ply import write_ply
 from kittishape.frames import CropConfig, NormalisedFrame, normalise_frame
 from kittishape.methods import Completion, CompletionMethod, make_method
@@ -46,10 +58,11 @@ from kittishape.tracklets import Tracklet, build_tracklets
 
 AB3DMOT_CAR_THRESHOLD = 3.24  # AB3DMOT's own Car score threshold (PointRCNN detections)
 FRAME_COLUMNS = [
-    "track_id", "tracklet", "frame", "status", "n_points", "score", "h", "w", "l", "x", "y",
-    "z", "ry", "ref_x", "ref_y", "ref_z", "ref_ry", "align_rx", "align_ry", "align_rz",
-    "align_tx", "align_ty", "align_tz", "cd_gt_x1e4", "ply", "ply_velo",
+    "track_id", "tracklet", "type", "frame", "status", "n_points", "score", "h", "w", "l", "x",
+    "y", "z", "ry", "ref_x", "ref_y", "ref_z", "ref_ry", "align_rx", "align_ry", "align_rz",
+    "align_tx", "align_ty", "align_tz", "cd_gt_x1e4", "ply", "ply_velo", "reason",
 ]
+STATUSES = ("ok", "too_few_points", "no_scan", "bad_scan")
 
 
 @dataclass
@@ -62,7 +75,7 @@ class PipelineConfig:
     tracks: str | None = None  # None: <root>/<split>/tracker/data_0; "gt": label_02
     out: str = "results"
     method: str = "temporal"
-    weights: str | None = None
+    weights: str | None = None  # None: the default weights (resolved: see resolve_weights)
     batch_size: int = 8
     min_score: float | None = None  # None: AB3DMOT's 3.24 for tracker files, none for gt
     frames: tuple[int, int] | None = None
@@ -73,14 +86,70 @@ class PipelineConfig:
     precision: str = "fp32"
     crop: CropConfig = field(default_factory=CropConfig)
 
-    def identity(self) -> dict[str, Any]:
-        """The settings two runs into the same folder must share."""
+    def identity(self, weights_sha256: str | None = None) -> dict[str, Any]:
+        """The settings two runs into the same folder must share.
+
+        ``weights`` is the SHA-256 of the weights file that ran (``temporal`` only: the
+        content, so a moved file still matches and a changed ``$KITTISHAPE_WEIGHTS`` does not);
+        ``precision`` counts for ``temporal`` only.
+        """
         d = asdict(self)
-        for k in ("out", "batch_size", "precision"):  # do not change what a frame's output is
+        for k in ("out", "batch_size"):  # do not change what a frame's output is
             d.pop(k)
+        temporal = self.method == "temporal"
+        d["weights"] = weights_sha256 if temporal else None
+        d["precision"] = self.precision if temporal else None
         d["frames"] = list(d["frames"]) if d["frames"] else None
         d["classes"] = list(d["classes"])
         return d
+
+
+def resolve_weights(cfg: PipelineConfig) -> tuple[Path | None, str | None]:
+    """The weights file a ``temporal`` run uses (absolute) and its SHA-256; (None, None) for
+    the other methods."""
+    if cfg.method != "temporal":
+        return None, None
+    from kittishape.methods.temporal import default_weights
+
+    path = (Path(cfg.weights) if cfg.weights else default_weights()).absolute()
+    return path, file_sha256(path)
+
+
+def file_sha256(path: Path) -> str | None:
+    """SHA-256 of a file; None if it cannot be read (loading it will say why)."""
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+    except OSError:
+        return None
+    return h.hexdigest()
+
+
+def load_method(cfg: PipelineConfig) -> CompletionMethod:
+    """Build the run's method (``temporal`` loads its weights)."""
+    w, _ = resolve_weights(cfg)
+    return make_method(cfg.method, cfg.n_out, w, cfg.precision)
+
+
+@dataclass
+class StreamStats:
+    """What one :meth:`CompletionPipeline.stream` call did (added up over tracklet groups)."""
+
+    tracklets: int = 0
+    frames_completed: int = 0
+    bad_scans: int = 0
+    scans_read: int = 0
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def add(self, other: StreamStats) -> StreamStats:
+        t = dict(self.timings)
+        for k, v in other.timings.items():
+            t[k] = t.get(k, 0.0) + v
+        return StreamStats(self.tracklets + other.tracklets,
+                           self.frames_completed + other.frames_completed,
+                           self.bad_scans + other.bad_scans, self.scans_read + other.scans_read, t)
 
 
 @dataclass
@@ -91,91 +160,260 @@ class RunSummary:
     frames_completed: int
     frames_recorded: int
     timings: dict[str, float]
+    bad_scans: int = 0
+    complete: bool = True
 
 
 def _seed_of(*parts: object) -> int:
     return zlib.crc32("/".join(str(p) for p in parts).encode())
 
 
-def _note(msg: str, quiet: bool) -> None:
-    if not quiet:
-        print(msg, file=sys.stderr)
+def print_message(kind: str, msg: str) -> None:
+    """Default message sink, on stderr and bar-aware: notes as they are, warnings and errors
+    (a failed sequence) prefixed."""
+    prefix = {"warning": "kittishape: warning: ", "error": "kittishape: "}.get(kind, "")
+    progress.note(prefix + msg)
+
+
+Say = Callable[[str, str], None]
 
 
 class CompletionPipeline:
-    """Runs one method over one sequence and writes the results folder (see module docstring)."""
+    """Runs one method over one sequence and writes the results folder (see module docstring).
+
+    Args:
+        method: a ready method (else built from ``cfg``, loading weights once).
+        strict: a bad scan is an error instead of a ``bad_scan`` row.
+        say: where notes and warnings go, ``say(kind, message)`` with kind ``note`` or
+            ``warning`` [default: stderr]; notes are not sent when ``quiet``.
+        lock: take the results folder's lock in :meth:`run` (a batch run holds it itself).
+    """
 
     def __init__(self, cfg: PipelineConfig, quiet: bool = False, overwrite: bool = False,
-                 method: CompletionMethod | None = None) -> None:
-        self.cfg, self.quiet, self.overwrite = cfg, quiet, overwrite
+                 method: CompletionMethod | None = None, strict: bool = False,
+                 say: Say | None = None, lock: bool = True) -> None:
+        self.cfg, self.quiet, self.overwrite, self.strict = cfg, quiet, overwrite, strict
         self.seq = KittiTrackingSequence(Path(cfg.root), cfg.split, cfg.seq)
         self.out_dir = Path(cfg.out) / self.seq.name
         self._method = method
+        self._say = say or print_message
+        self._lock = lock
+        self._tracklets: list[Tracklet] | None = None
+        self.label = f"{self.seq.name} {cfg.method}"  # the progress bar's label
+        self.bars = True  # False: no progress bar even on a terminal (a Dask worker)
+        self.skipped = 0  # finished tracklets that prepare() found
         self.timings: dict[str, float] = defaultdict(float)
 
+    def note(self, msg: str) -> None:
+        if not self.quiet:
+            self._say("note", msg)
+
+    def warn(self, msg: str) -> None:
+        self._say("warning", msg)
+
+    # ------------------------------------------------------------------------------ the job
+    def run(self) -> RunSummary:
+        """The whole job for one sequence: prepare, stream the pending tracklets, finish."""
+        from kittishape.lock import RunLock
+
+        with RunLock(Path(self.cfg.out)) if self._lock else nullcontext() as lock:
+            if lock is not None and lock.stale_owner:
+                self.note(f"took over the stale lock of a dead run (pid "
+                          f"{lock.stale_owner.get('pid')})")
+            pending = self.prepare()
+            try:
+                stats = self.stream(pending)
+            except (UserError, KeyboardInterrupt) as e:
+                self.finish_after_error(str(e) or type(e).__name__)
+                raise
+            return self.finish(stats)
+
+    def prepare(self) -> list[Tracklet]:
+        """Read the tracks, build the method, check and set up the output folder; returns the
+        tracklets not finished yet."""
+        tracklets = self.tracklets
+        method = self.method  # fail on bad weights before touching the output folder
+        self._check_points(method)
+        self._prepare_out_dir()
+        pending = [t for t in tracklets if not self._finished(t)]
+        done = len(tracklets) - len(pending)
+        if done:
+            self.note(f"{self.seq.name}: {done} finished tracklet(s) skipped")
+        for t in pending:
+            if len(t.rows) == 1:
+                self.note(f"{self.seq.name}: tracklet {t.key} has one frame (no consistency "
+                          "pair)")
+        self.skipped = done
+        return pending
+
+    def stream(self, tracklets: list[Tracklet]) -> StreamStats:
+        """Complete the given (pending) tracklets frame by frame; each one's ``track.json`` is
+        written after its last frame."""
+        t0 = time.perf_counter()
+        self.timings = defaultdict(float)
+        by_frame, records, last_frame = self._index_frames(tracklets)
+        method = self.method
+        states = {t.key: method.new_state(_seed_of(self.cfg.seed, self.seq.seq, t.key))
+                  for t in tracklets}
+        gt = {t.track_id: self.seq.ground_truth_shape(t.track_id) for t in tracklets}
+        ego = self.seq.ego_poses()
+        stats = StreamStats(tracklets=len(tracklets))
+        frames_sorted = sorted(by_frame)
+        with progress.bar(frames_sorted, label=self.label, quiet=self.quiet or not self.bars
+                          ) as bar:
+            for frame in bar:
+                n_ok, bad = self._process_frame(frame, by_frame[frame], states, records, gt, ego)
+                stats.frames_completed += n_ok
+                stats.bad_scans += bad
+                for t, _ in by_frame[frame]:
+                    if last_frame.get(t.key) == frame:
+                        self._finish_tracklet(t, records[t.key])
+        for t in tracklets:  # tracklets with no scan at all
+            if t.key not in last_frame:
+                self._finish_tracklet(t, records[t.key])
+        stats.scans_read = len(frames_sorted) - stats.bad_scans
+        self.timings["stream_s"] = time.perf_counter() - t0
+        stats.timings = dict(self.timings)
+        return stats
+
+    def finish(self, stats: StreamStats | None = None, error: str | None = None) -> RunSummary:
+        """Write frames.csv, consistency.csv and refined_tracks.txt from every finished
+        tracklet, then run.json (``complete: false`` and the error if the run stopped)."""
+        stats = stats or StreamStats()
+        t0 = time.perf_counter()
+        frames_df = self._write_tables()
+        timings = dict(stats.timings)
+        timings["tables_s"] = time.perf_counter() - t0
+        n_scans = max(stats.scans_read, 1)
+        timings["read_crop_ms_per_scan"] = (
+            1e3 * (timings.get("read_s", 0.0) + timings.get("crop_s", 0.0)) / n_scans)
+        done = self.skipped
+        summary = RunSummary(self.out_dir, len(self.tracklets), done, stats.frames_completed,
+                             len(frames_df), timings, stats.bad_scans, error is None)
+        atomic_write_text(self.out_dir / "run.json", json.dumps(
+            {"complete": error is None, "error": error, "tracklets": summary.tracklets,
+             "skipped_finished": done, "frames_completed": stats.frames_completed,
+             "scans_read": stats.scans_read, "bad_scans": stats.bad_scans,
+             "timings": timings}, indent=2))
+        return summary
+
+    def finish_after_error(self, error: str) -> None:
+        """Best effort after a failure mid-run: tables of what finished, so no folder holds
+        track.json files that frames.csv does not list."""
+        try:
+            if (self.out_dir / "config.json").is_file():
+                self.finish(None, error=error)
+        except UserError:
+            pass
+
     # ----------------------------------------------------------------------------- set-up
-    def _tracklets(self) -> list[Tracklet]:
+    @property
+    def tracklets(self) -> list[Tracklet]:
+        if self._tracklets is None:
+            self._tracklets = self._build_tracklets()
+        return self._tracklets
+
+    def _build_tracklets(self) -> list[Tracklet]:
         cfg = self.cfg
+        _ = self.seq.calib  # a sequence whose calib cannot be read fails before any work
         rows = self.seq.tracks(cfg.tracks)
         min_score = cfg.min_score
         if min_score is None and str(cfg.tracks) != "gt":
             min_score = AB3DMOT_CAR_THRESHOLD
         tls = build_tracklets(rows, cfg.classes, min_score, cfg.max_gap, cfg.frames)
         if not tls:
-            raise UserError(
+            raise NoTracksError(
                 f"sequence {self.seq.name}: no {'/'.join(cfg.classes)} tracks"
                 + (f" with mean score >= {min_score}" if min_score is not None else "")
                 + (f" in frames {cfg.frames[0]}:{cfg.frames[1]}" if cfg.frames else "")
             )
         return tls
 
-    def _prepare_out_dir(self) -> None:
-        cfg_path = self.out_dir / "config.json"
-        ident = self.cfg.identity()
-        if self.out_dir.exists() and self.overwrite:
-            shutil.rmtree(self.out_dir)
-        elif cfg_path.is_file():
-            old = json.loads(cfg_path.read_text()).get("identity")
-            if old != json.loads(json.dumps(ident)):
-                diff = sorted(k for k in ident if old is None or old.get(k) != ident[k])
-                raise UserError(
-                    f"{self.out_dir} holds a run with other settings ({', '.join(diff)}): "
-                    "pass --overwrite or choose another --out"
-                )
-        elif self.out_dir.exists() and any(self.out_dir.iterdir()):
-            raise UserError(f"{self.out_dir} exists and is not a kittishape run: pass --overwrite")
-        method = self.method
-        atomic_write_text(cfg_path, json.dumps(
-            {"identity": ident, "method_config": method.config(), "batch_size": self.cfg.batch_size,
-             "precision": self.cfg.precision}, indent=2, default=str))
-
     @property
     def method(self) -> CompletionMethod:
         if self._method is None:
-            w = Path(self.cfg.weights) if self.cfg.weights else None
-            self._method = make_method(self.cfg.method, self.cfg.n_out, w, self.cfg.precision)
+            self._method = load_method(self.cfg)
         return self._method
 
-    # -------------------------------------------------------------------------------- run
-    def run(self) -> RunSummary:
-        t0 = time.perf_counter()
-        tracklets = self._tracklets()
-        method = self.method  # fail on bad weights before touching the output folder
-        self._prepare_out_dir()
-        pending = [t for t in tracklets if not (self._track_dir(t) / "track.json").is_file()]
-        done = len(tracklets) - len(pending)
-        if done:
-            _note(f"{self.seq.name}: {done} finished tracklet(s) skipped", self.quiet)
-        for t in pending:
-            if len(t.rows) == 1:
-                _note(f"{self.seq.name}: tracklet {t.key} has one frame (no consistency pair)",
-                      self.quiet)
+    def _check_points(self, method: CompletionMethod) -> None:
+        net = getattr(method, "net", None)
+        want = getattr(getattr(net, "cfg", None), "n_points", None)
+        if want is not None and want != self.cfg.crop.n_points:
+            raise UserError(f"--points {self.cfg.crop.n_points} does not match the network's "
+                            f"{want} input points (leave --points out to use the network's)")
 
+    def identity(self) -> dict[str, Any]:
+        return self.cfg.identity(resolve_weights(self.cfg)[1])
+
+    def _prepare_out_dir(self) -> None:
+        out = self.out_dir
+        if out.exists() and not out.is_dir():
+            raise UserError(f"{out} is a file, not a results folder: remove it or choose "
+                            "another --out")
+        if out.is_dir() and self.overwrite:
+            try:
+                shutil.rmtree(out)
+            except OSError as e:
+                raise UserError(f"cannot remove {out} for --overwrite ({e.strerror or e})"
+                                ) from None
+        elif out.is_dir():
+            remove_stale_temps(out)  # left by a killed run; we hold the folder's lock
+        cfg_path = out / "config.json"
+        ident = json.loads(json.dumps(self.identity()))
+        if cfg_path.is_file():
+            try:
+                old = json.loads(read_text(cfg_path, "run config"))["identity"]
+                if not isinstance(old, dict):
+                    raise TypeError
+            except (ValueError, KeyError, TypeError):
+                raise UserError(f"{cfg_path} is unreadable (corrupt?): pass --overwrite to "
+                                "start this sequence again, or choose another --out") from None
+            if old != ident:
+                diff = sorted(k for k in ident if old.get(k) != ident[k])
+                raise UserError(
+                    f"{out} holds a run with other settings ({', '.join(diff)}): "
+                    "pass --overwrite or choose another --out"
+                )
+        elif out.exists() and any(out.iterdir()):
+            raise UserError(f"{out} exists and is not a kittishape run: pass --overwrite")
+        weights, sha = resolve_weights(self.cfg)
+        method = self.method
+        resolved = {"weights": str(weights) if weights else None, "weights_sha256": sha,
+                    "precision": self.cfg.precision if self.cfg.method == "temporal" else None,
+                    "n_points": self.cfg.crop.n_points}
+        atomic_write_text(cfg_path, json.dumps(
+            {"identity": ident, "resolved": resolved, "method_config": method.config(),
+             "batch_size": self.cfg.batch_size}, indent=2, default=str))
+
+    def _finished(self, t: Tracklet) -> bool:
+        """True if ``t`` has a readable track.json whose PLYs exist; a damaged record is
+        removed (with a warning) so that the tracklet is done again."""
+        p = self._track_dir(t) / "track.json"
+        if not p.is_file():
+            return False
+        recs = _read_track_json(p)
+        problem = None
+        if recs is None:
+            problem = "is unreadable"
+        else:
+            missing = [r["ply"] for r in recs if r.get("status") == "ok"
+                       for f in (r.get("ply"), r.get("ply_velo"))
+                       if not f or not (self.out_dir / f).is_file()]
+            if missing:
+                problem = f"lists {len(missing)} missing PLY file(s)"
+        if problem is None:
+            return True
+        self.warn(f"{p} {problem}: tracklet {t.key} is completed again")
+        p.unlink(missing_ok=True)
+        return False
+
+    # -------------------------------------------------------------------------------- run
+    def _index_frames(self, tracklets: list[Tracklet]):
         have_scan = set(self.seq.scan_frames)
         by_frame: dict[int, list[tuple[Tracklet, TrackRow]]] = defaultdict(list)
-        records: dict[str, list[dict]] = {t.key: [] for t in pending}
+        records: dict[str, list[dict]] = {t.key: [] for t in tracklets}
         missing: set[int] = set()
-        for t in pending:
+        for t in tracklets:
             for r in t.rows:
                 if r.frame in have_scan:
                     by_frame[r.frame].append((t, r))
@@ -184,53 +422,32 @@ class CompletionPipeline:
                     records[t.key].append(self._record(t, r, "no_scan", 0))
         if missing:
             m = sorted(missing)
-            _note(f"{self.seq.name}: {len(m)} tracked frame(s) have no scan on disk "
-                  f"({_ranges(m)}); processed the {len(by_frame)} that exist", self.quiet)
-
+            self.note(f"{self.seq.name}: {len(m)} tracked frame(s) have no scan on disk "
+                      f"({_ranges(m)}); processed the {len(by_frame)} that exist")
         last_frame = {t.key: max(r.frame for r in t.rows if r.frame in have_scan)
-                      for t in pending if any(r.frame in have_scan for r in t.rows)}
-        states = {t.key: method.new_state(_seed_of(self.cfg.seed, self.seq.seq, t.key))
-                  for t in pending}
-        gt = {t.track_id: self.seq.ground_truth_shape(t.track_id) for t in pending}
-        ego = self.seq.ego_poses()
-        n_done = 0
-        import click  # the progress bar is the only UI piece the library uses
-
-        frames_sorted = sorted(by_frame)
-        with click.progressbar(frames_sorted, label=f"{self.seq.name} {self.cfg.method}",
-                               file=sys.stderr, hidden=self.quiet) as bar:
-            for frame in bar:
-                n_done += self._process_frame(frame, by_frame[frame], states, records, gt, ego)
-                for t, _ in by_frame[frame]:
-                    if last_frame.get(t.key) == frame:
-                        self._finish_tracklet(t, records[t.key])
-        for t in pending:  # tracklets with no scan at all
-            if t.key not in last_frame:
-                self._finish_tracklet(t, records[t.key])
-
-        frames_df = self._write_tables(tracklets)
-        self.timings["total_s"] = time.perf_counter() - t0
-        n_scans = max(len(frames_sorted), 1)
-        self.timings["read_crop_ms_per_scan"] = (
-            1e3 * (self.timings["read_s"] + self.timings["crop_s"]) / n_scans
-        )
-        summary = RunSummary(self.out_dir, len(tracklets), done, n_done, len(frames_df),
-                             dict(self.timings))
-        atomic_write_text(self.out_dir / "run.json", json.dumps(
-            {"tracklets": summary.tracklets, "skipped_finished": done,
-             "frames_completed": n_done, "scans_read": len(frames_sorted),
-             "timings": summary.timings}, indent=2))
-        return summary
+                      for t in tracklets if any(r.frame in have_scan for r in t.rows)}
+        return by_frame, records, last_frame
 
     def _track_dir(self, t: Tracklet) -> Path:
         suffix = t.key[len(str(t.track_id)):]
         return self.out_dir / f"{t.track_id:04d}{suffix}"
 
     def _process_frame(self, frame: int, items: list[tuple[Tracklet, TrackRow]],
-                       states: dict, records: dict, gt: dict, ego: np.ndarray | None) -> int:
+                       states: dict, records: dict, gt: dict, ego: np.ndarray | None
+                       ) -> tuple[int, int]:
+        """Crop and complete one frame's boxes; returns (frames completed, bad scans)."""
         cfg = self.cfg
         t = time.perf_counter()
-        scan = self.seq.scan(frame)[:, :3]
+        try:
+            scan = self.seq.scan(frame)[:, :3]
+        except BadScanError as e:
+            if self.strict:
+                raise UserError(f"{e} (--strict)") from None
+            self.warn(f"{self.seq.name} frame {frame}: bad scan ({e.reason}); recorded as "
+                      f"bad_scan for {len(items)} track(s)")
+            for tl, row in items:
+                records[tl.key].append(self._record(tl, row, "bad_scan", 0, e.reason))
+            return 0, 1
         self.timings["read_s"] += time.perf_counter() - t
         t = time.perf_counter()
         ready: list[tuple[Tracklet, NormalisedFrame]] = []
@@ -251,7 +468,7 @@ class CompletionPipeline:
             for (tl, nf), comp in zip(chunk, comps):
                 records[tl.key].append(self._write_output(tl, nf, comp, gt.get(tl.track_id), ego))
             self.timings["write_s"] += time.perf_counter() - t
-        return len(ready)
+        return len(ready), 0
 
     def _write_output(self, tl: Tracklet, nf: NormalisedFrame, comp: Completion,
                       gt: np.ndarray | None, ego: np.ndarray | None) -> dict:
@@ -285,43 +502,65 @@ class CompletionPipeline:
         return {"ref_x": x, "ref_y": yc + nf.row.h / 2, "ref_z": z, "ref_ry": ry}
 
     @staticmethod
-    def _record(tl: Tracklet, r: TrackRow, status: str, n: int) -> dict:
+    def _record(tl: Tracklet, r: TrackRow, status: str, n: int, reason: str = "") -> dict:
         return {
-            "track_id": tl.track_id, "tracklet": tl.key, "frame": r.frame, "status": status,
-            "n_points": n, "score": r.score, "h": r.h, "w": r.w, "l": r.l, "x": r.x, "y": r.y,
-            "z": r.z, "ry": r.ry, "ref_x": math.nan, "ref_y": math.nan, "ref_z": math.nan,
-            "ref_ry": math.nan, **{f"align_{c}": math.nan for c in
-                                   ("rx", "ry", "rz", "tx", "ty", "tz")},
-            "cd_gt_x1e4": math.nan, "ply": "", "ply_velo": "",
+            "track_id": tl.track_id, "tracklet": tl.key, "type": r.type, "frame": r.frame,
+            "status": status, "n_points": n, "score": r.score, "h": r.h, "w": r.w, "l": r.l,
+            "x": r.x, "y": r.y, "z": r.z, "ry": r.ry, "ref_x": math.nan, "ref_y": math.nan,
+            "ref_z": math.nan, "ref_ry": math.nan,
+            **{f"align_{c}": math.nan for c in ("rx", "ry", "rz", "tx", "ty", "tz")},
+            "cd_gt_x1e4": math.nan, "ply": "", "ply_velo": "", "reason": reason,
         }
 
     def _finish_tracklet(self, t: Tracklet, recs: list[dict]) -> None:
         recs.sort(key=lambda r: r["frame"])
         atomic_write_text(self._track_dir(t) / "track.json", json.dumps(recs, default=_json_num))
 
-    def _write_tables(self, tracklets: list[Tracklet]):
+    def _write_tables(self):
         import pandas as pd
 
         from kittishape.consistency import consistency_table
 
         recs: list[dict] = []
-        for t in tracklets:
+        for t in self.tracklets:
             p = self._track_dir(t) / "track.json"
             if p.is_file():
-                recs += json.loads(p.read_text())
-        df = pd.DataFrame(recs, columns=FRAME_COLUMNS).sort_values(["frame", "track_id"])
+                got = _read_track_json(p)
+                if got is None:
+                    raise UserError(f"{p} is unreadable: rerun to complete tracklet {t.key} "
+                                    "again")
+                recs += got
+        df = pd.DataFrame(recs, columns=FRAME_COLUMNS)
+        if len(df):
+            df = df.sort_values(["frame", "track_id", "tracklet"], kind="stable")
         atomic_write_text(self.out_dir / "frames.csv", df.to_csv(index=False, float_format="%.6g"))
         cons = consistency_table(self.out_dir, df)
         atomic_write_text(self.out_dir / "consistency.csv",
                           cons.to_csv(index=False, float_format="%.6g"))
         lines = []
         for r in df[df.status == "ok"].itertuples():
-            row = TrackRow(int(r.frame), int(r.track_id), self.cfg.classes[0], r.h, r.w, r.l,
+            row = TrackRow(int(r.frame), int(r.track_id), str(r.type), r.h, r.w, r.l,
                            r.ref_x, r.ref_y, r.ref_z, r.ref_ry,
                            r.score if math.isfinite(r.score) else 1.0)
             lines.append(format_track_line(row, with_score=True))
         atomic_write_text(self.out_dir / "refined_tracks.txt", "\n".join(lines) + "\n")
         return df
+
+
+def _read_track_json(p: Path) -> list[dict] | None:
+    """A tracklet's records, or None if the file is damaged."""
+    try:
+        recs = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(recs, list) or not all(
+            isinstance(r, dict) and {"frame", "status", "track_id", "tracklet"} <= r.keys()
+            for r in recs):
+        return None
+    for r in recs:  # records from before the type / reason columns
+        r.setdefault("type", "")
+        r.setdefault("reason", "")
+    return recs
 
 
 def _json_num(v: Any) -> Any:

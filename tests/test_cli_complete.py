@@ -125,18 +125,22 @@ def test_user_errors_are_one_line_exit_2(tiny_root: Path, tmp_path: Path):
         assert code == 2, (msg, text)
         assert msg in text and "Traceback" not in text
         assert len(text.strip().splitlines()) == 1
+
+    # a sequence whose tracks or calib cannot be read fails (exit 1) in one line on stderr
     bad = tmp_path / "bad.txt"
     for content, msg in [("0 7 Car 0 0 0\n", "unknown track format"),
                          (car_label(0, 7, 0, 15, score=5) + "\n0 8 Car\n", "expected 18"),
                          (car_label(0, 7, 0, 15, score=5).replace("1.65", "nan") + "\n", "NaN")]:
         bad.write_text(content)
-        code, text = _err("complete", "--seq", 3, "--root", tiny_root, "--tracks", bad,
-                          "--out", out)
-        assert code == 2 and msg in text and "Traceback" not in text
+        res = CliRunner().invoke(cli, [str(a) for a in ("complete", "--seq", 3, "--root",
+                                                        tiny_root, "--tracks", bad, "--out",
+                                                        out)])
+        assert res.exit_code == 1 and msg in res.stderr and "Traceback" not in res.output
+        assert len(res.stderr.strip().splitlines()) == 1
     assert not (out / "0003").exists()  # nothing half-written by a failed run
     (tiny_root / "training" / "calib" / "0003.txt").unlink()
     code, text = _err("complete", "--seq", 3, "--root", tiny_root, "--tracks", "gt", "--out", out)
-    assert code == 2 and "calib file not found" in text
+    assert code == 1 and "calib file not found" in text
 
 
 def test_one_frame_track_and_empty_crops(tiny_root: Path, tmp_path: Path):

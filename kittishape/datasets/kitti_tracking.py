@@ -11,6 +11,7 @@ from kittishape.errors import UserError
 from kittishape.formats.kitti import (
     Calib,
     TrackRow,
+    frame_number,
     read_calib,
     read_label_02,
     read_oxts_poses,
@@ -76,8 +77,10 @@ class KittiTrackingSequence:
 
     @cached_property
     def scan_frames(self) -> list[int]:
-        """Frame numbers that have a scan on disk, sorted."""
-        return sorted(int(p.stem) for p in self.velodyne_dir.glob("[0-9]*.bin"))
+        """Frame numbers that have a scan on disk, sorted (other names, such as
+        ``000001 copy.bin``, are not scans and are ignored)."""
+        return sorted(n for p in self.velodyne_dir.glob("[0-9]*.bin")
+                      if (n := frame_number(p)) is not None)
 
     def scan_path(self, frame: int) -> Path:
         return self.velodyne_dir / f"{frame:06d}.bin"
@@ -111,4 +114,13 @@ class KittiTrackingSequence:
     def ground_truth_shape(self, track_id: int) -> np.ndarray | None:
         """(2048, 3) true complete shape, metric object frame (simulated data only)."""
         p = self.shapes_dir / f"{track_id:04d}.npy"
-        return np.load(p) if p.is_file() else None
+        if not p.is_file():
+            return None
+        try:
+            shape = np.load(p, allow_pickle=False)
+        except (OSError, ValueError, EOFError) as e:
+            raise UserError(f"{p}: not a readable .npy ground-truth shape ({e})") from None
+        if shape.ndim != 2 or shape.shape[1] != 3 or not len(shape) \
+                or not np.isfinite(shape).all():
+            raise UserError(f"{p}: ground-truth shape must be finite (N, 3) points")
+        return shape

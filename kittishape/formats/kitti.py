@@ -14,26 +14,70 @@ pandas APIs removed in 2.0 (see docs/design.md).
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from kittishape.errors import UserError
+from kittishape.errors import BadScanError, UserError
 
 __all__ = [
     "Calib",
     "TrackRow",
     "format_track_line",
+    "frame_number",
     "read_ab3dmot",
     "read_calib",
     "read_label_02",
     "read_object_label",
     "read_oxts_poses",
+    "read_text",
     "read_tracks",
     "read_velodyne",
     "write_velodyne",
 ]
+
+
+# ------------------------------------------------------------------------------------ file names
+_FRAME_NAME = re.compile(r"[0-9]{1,9}")
+MAX_COORD = 1e4  # metres: a scan point or box further than 10 km is corrupt data, not a car
+MAX_DIM = 100.0  # metres: the largest box side accepted
+
+
+def frame_number(path: Path) -> int | None:
+    """The frame number of ``FFFFFF.bin`` / ``FFFFFF.txt``; None for any other name
+    (``000001 copy.bin``, ``1e3.txt``), which the folder readers ignore."""
+    stem = Path(path).stem
+    return int(stem) if _FRAME_NAME.fullmatch(stem) else None
+
+
+def read_text(path: Path, what: str) -> str:
+    """The UTF-8 text of a file, or a :class:`UserError` naming it (unreadable, not UTF-8)."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise UserError(f"{path}: cannot read the {what} ({e.strerror or e})") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise UserError(f"{path}: not a text {what} (invalid UTF-8 at byte {e.start})") from None
+
+
+def _float(s: str) -> float:
+    return float(s)  # ValueError on anything but a number; 'nan' / 'inf' are checked by callers
+
+
+def _int(s: str) -> int:
+    """An integer written as ``12`` or ``12.0``; ValueError otherwise (also for inf / nan)."""
+    try:
+        return int(s)
+    except ValueError:
+        f = float(s)
+        if not f.is_integer():
+            raise ValueError(s) from None
+        return int(f)
 
 
 # --------------------------------------------------------------------------------------- velodyne
@@ -42,14 +86,31 @@ def read_velodyne(path: Path) -> np.ndarray:
 
     Returns:
         (N, 4) float32: x, y, z in metres (velodyne frame), reflectance in [0, 1].
+
+    Raises:
+        BadScanError (a :class:`UserError`): missing, unreadable, empty, size not a multiple of 16
+        (truncated), or coordinates that are not finite numbers within 10 km.
     """
     path = Path(path)
-    if not path.is_file():
-        raise UserError(f"velodyne scan not found: {path}")
-    size = path.stat().st_size
-    if size % 16:
-        raise UserError(f"{path}: size {size} B is not a multiple of 16 (N x 4 float32 expected)")
-    return np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise BadScanError(path, "velodyne scan not found") from None
+    except OSError as e:
+        raise BadScanError(path, f"cannot read the scan ({e.strerror or e})") from None
+    if not data:
+        raise BadScanError(path, "empty scan file (0 B)")
+    if len(data) % 16:
+        raise BadScanError(path, f"size {len(data)} B is not a multiple of 16 "
+                            "(N x 4 float32 expected; truncated?)")
+    scan = np.frombuffer(data, dtype="<f4").reshape(-1, 4).astype(np.float32)
+    xyz = scan[:, :3]
+    bad = ~np.isfinite(xyz).all(axis=1)
+    bad[~bad] = (np.abs(xyz[~bad]) > MAX_COORD).any(axis=1)
+    if bad.any():
+        raise BadScanError(path, f"{int(bad.sum())} of {len(scan)} points have non-finite or "
+                            f"implausible coordinates (beyond {MAX_COORD:.0f} m): corrupt")
+    return scan
 
 
 def write_velodyne(path: Path, points: np.ndarray) -> None:
@@ -106,29 +167,45 @@ def read_calib(path: Path) -> Calib:
     if not path.is_file():
         raise UserError(f"calib file not found: {path}")
     values: dict[str, np.ndarray] = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text(path, "calib file").splitlines(), 1):
         parts = line.split()
         if not parts:
             continue
         key = parts[0].rstrip(":")
         try:
-            nums = np.array([float(v) for v in parts[1:]])
+            nums = np.array([_float(v) for v in parts[1:]], dtype=np.float64)
         except ValueError:
             raise UserError(f"{path}:{lineno}: non-numeric calib values for {key}") from None
         values[_CALIB_KEYS.get(key, key)] = nums
-    for need, n in (("R_rect", 9), ("Tr_velo_cam", 12)):
+    for need, n in (("R_rect", 9), ("Tr_velo_cam", 12), ("P2", 12), ("Tr_imu_velo", 12)):
         if need not in values:
+            if need in ("P2", "Tr_imu_velo"):  # optional
+                continue
             raise UserError(f"{path}: no {need} (or its object-style alias) in calib file")
         if values[need].size != n:
             raise UserError(f"{path}: {need} has {values[need].size} values, expected {n}")
-    p2 = values.get("P2", np.zeros(12))
+        if not np.isfinite(values[need]).all():
+            raise UserError(f"{path}: {need} holds NaN or infinite values")
     imu = values.get("Tr_imu_velo")
-    return Calib(
-        P2=p2.reshape(3, 4),
+    calib = Calib(
+        P2=values.get("P2", np.zeros(12)).reshape(3, 4),
         R_rect=_homog(values["R_rect"].reshape(3, 3)),
         Tr_velo_cam=_homog(values["Tr_velo_cam"].reshape(3, 4)),
-        Tr_imu_velo=_homog(imu.reshape(3, 4)) if imu is not None and imu.size == 12 else None,
+        Tr_imu_velo=_homog(imu.reshape(3, 4)) if imu is not None else None,
     )
+    for name, m in (("R_rect", calib.R_rect), ("Tr_velo_cam", calib.Tr_velo_cam),
+                    ("Tr_imu_velo", calib.Tr_imu_velo)):
+        if m is not None and not _is_rotation(m[:3, :3]):
+            raise UserError(f"{path}: the 3x3 part of {name} is not a rotation "
+                            "(singular or scaled calib)")
+        if m is not None and np.abs(m[:3, 3]).max() > MAX_COORD:
+            raise UserError(f"{path}: {name} translates by more than {MAX_COORD:.0f} m")
+    return calib
+
+
+def _is_rotation(r: np.ndarray, tol: float = 1e-2) -> bool:
+    """Orthonormal with determinant +1, to ``tol`` (real calibs are good to ~1e-6)."""
+    return bool(np.abs(r @ r.T - np.eye(3)).max() < tol and abs(np.linalg.det(r) - 1.0) < tol)
 
 
 def write_calib(path: Path, calib: Calib) -> None:
@@ -169,7 +246,7 @@ class TrackRow:
 
 def _parse_rows(path: Path, ncols: int, layout: str) -> list[TrackRow]:
     rows: list[TrackRow] = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text(path, f"{layout} track file").splitlines(), 1):
         parts = line.split()
         if not parts:
             continue
@@ -184,18 +261,32 @@ def _parse_rows(path: Path, ncols: int, layout: str) -> list[TrackRow]:
 def _row_from_parts(path: Path, lineno: int, parts: list[str], layout: str) -> TrackRow:
     try:
         if layout == "trk_withid":  # type -1 -1 alpha x1 y1 x2 y2 h w l x y z ry score id
-            frame, tid, typ, rest = -1, int(float(parts[16])), parts[0], parts[3:15]
+            frame, tid, typ, rest = 0, _int(parts[16]), parts[0], parts[3:15]
         else:  # frame id type trunc occ alpha x1 y1 x2 y2 h w l x y z ry [score]
-            frame, tid, typ, rest = int(parts[0]), int(parts[1]), parts[2], parts[5:17]
-        v = [float(s) for s in rest]
-        score = float(parts[17]) if layout == "data_0" else (
-            float(parts[15]) if layout == "trk_withid" else math.inf
+            frame, tid, typ, rest = _int(parts[0]), _int(parts[1]), parts[2], parts[5:17]
+        v = [_float(s) for s in rest]
+        score = _float(parts[17]) if layout == "data_0" else (
+            _float(parts[15]) if layout == "trk_withid" else math.inf
         )
     except ValueError:
-        raise UserError(f"{path}:{lineno}: non-numeric value in a {layout} row") from None
+        raise UserError(f"{path}:{lineno}: non-numeric value in a {layout} row "
+                        "(or a frame / track id that is not an integer)") from None
     alpha, x1, y1, x2, y2, h, w, l, x, y, z, ry = v
-    if typ != "DontCare" and not all(math.isfinite(a) for a in (h, w, l, x, y, z, ry)):
-        raise UserError(f"{path}:{lineno}: NaN or infinite box values")
+    where = f"{path}:{lineno}"
+    if not 0 <= frame < 10**9:
+        raise UserError(f"{where}: frame {frame} out of range")
+    if not -1 <= tid < 10**9:
+        raise UserError(f"{where}: track id {tid} out of range (-1 for DontCare, else >= 0)")
+    if typ != "DontCare":
+        if not all(math.isfinite(a) for a in (h, w, l, x, y, z, ry)):
+            raise UserError(f"{where}: NaN or infinite box values")
+        if not all(0 < d <= MAX_DIM for d in (h, w, l)):
+            raise UserError(f"{where}: box dimensions h w l = {h:g} {w:g} {l:g} must be "
+                            f"positive and at most {MAX_DIM:g} m")
+        if max(abs(x), abs(y), abs(z)) > MAX_COORD or abs(ry) > 1e3:
+            raise UserError(f"{where}: box location or rotation out of range")
+    if math.isnan(score) or (layout != "label_02" and not math.isfinite(score)):
+        raise UserError(f"{where}: score is not a finite number")
     return TrackRow(frame, tid, typ, h, w, l, x, y, z, ry, score, alpha, (x1, y1, x2, y2))
 
 
@@ -224,13 +315,14 @@ def read_ab3dmot(path: Path, seq: int | None = None) -> list[TrackRow]:
     if path.is_file():
         return _parse_rows(path, 18, "data_0")
     if path.is_dir():
-        files = sorted(path.glob("[0-9]*.txt"))
+        files = sorted((n, f) for f in path.glob("[0-9]*.txt")
+                       if (n := frame_number(f)) is not None)
         if not files:
             raise UserError(f"{path}: no sequence file or per-frame track files found")
         rows: list[TrackRow] = []
-        for f in files:
+        for n, f in files:
             for r in _parse_rows(f, 17, "trk_withid"):
-                rows.append(replace(r, frame=int(f.stem)))
+                rows.append(replace(r, frame=n))
         return rows
     raise UserError(f"track file or folder not found: {path}")
 
@@ -242,7 +334,8 @@ def read_tracks(path: Path, seq: int) -> list[TrackRow]:
         return read_ab3dmot(path, seq)
     if not path.is_file():
         raise UserError(f"track file or folder not found: {path}")
-    first = next((ln.split() for ln in path.read_text().splitlines() if ln.strip()), None)
+    text = read_text(path, "track file")
+    first = next((ln.split() for ln in text.splitlines() if ln.strip()), None)
     if first is None:
         return []
     if len(first) == 17:
@@ -261,7 +354,7 @@ def read_object_label(path: Path) -> list[TrackRow]:
     if not path.is_file():
         raise UserError(f"label file not found: {path}")
     rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text(path, "label file").splitlines(), 1):
         parts = line.split()
         if not parts:
             continue
@@ -291,10 +384,20 @@ def read_oxts_poses(path: Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise UserError(f"oxts file not found: {path}")
-    rows = [ln.split() for ln in path.read_text().splitlines() if ln.strip()]
+    rows = [ln.split() for ln in read_text(path, "oxts file").splitlines() if ln.strip()]
     if not rows or any(len(r) != 30 for r in rows):
         raise UserError(f"{path}: oxts rows must have 30 columns")
-    data = np.array(rows, dtype=np.float64)
+    try:
+        data = np.array([[_float(v) for v in r] for r in rows], dtype=np.float64)
+    except ValueError:
+        raise UserError(f"{path}: non-numeric oxts values") from None
+    lat, lon, alt, rpy = data[:, 0], data[:, 1], data[:, 2], data[:, 3:6]
+    if not np.isfinite(data[:, :6]).all():
+        raise UserError(f"{path}: NaN or infinite oxts pose values")
+    if (np.abs(lat) >= 89.0).any() or (np.abs(lon) > 180.0).any():
+        raise UserError(f"{path}: latitude / longitude out of range")
+    if (np.abs(alt) > 1e5).any() or (np.abs(rpy) > 100.0).any():
+        raise UserError(f"{path}: altitude or roll / pitch / yaw out of range")
     er = 6378137.0
     scale = math.cos(data[0, 0] * math.pi / 180.0)
     poses = np.zeros((len(data), 4, 4))

@@ -1,0 +1,477 @@
+"""Batch runs: many sequences, serially or on a Dask cluster, surviving bad data and crashes.
+
+:func:`run_batch` is what ``kittishape complete`` runs, for one sequence or fifty:
+
+1. take the results folder's lock (:mod:`kittishape.lock`) and load the method once;
+2. :func:`_plan`: per sequence, read calib and tracks, check / write ``config.json`` and cut the
+   tracklets into *groups* of about ``group_frames`` box-frames (a long sequence becomes several
+   units of work; a short one is one). A sequence whose calib or tracks cannot be read fails
+   here, in one line, and the others go on; a results folder that cannot take the run (other
+   settings, a file in the way, a corrupt config.json) stops the run before any work;
+3. :func:`_execute_serial` or :func:`_execute_dask`: stream every group's pending tracklets,
+   then finish each sequence (tables from its ``track.json`` files, ``run.json``);
+4. :func:`write_summary`: one row per sequence in ``OUT/summary.csv``, from the files on disk.
+
+Serial and distributed runs execute the same groups with the same functions, so their outputs are
+identical, byte for byte (serial runs never import Dask). Groups are fixed by the tracklets alone
+(not by what is left to do), so a resumed run batches like an uninterrupted one. With
+``--workers N`` the tasks go to a Dask ``LocalCluster`` of N processes on 127.0.0.1; with
+``--scheduler tcp://HOST:PORT`` to an existing cluster, whose workers must see the KITTI root,
+the weights and the results folder at the same paths (docs/batch.md). Each worker process
+builds the method (loads the network) once and keeps it for all its tasks.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from kittishape.errors import NoTracksError, UserError
+from kittishape.methods import CompletionMethod
+from kittishape.pipeline import (
+    CompletionPipeline,
+    PipelineConfig,
+    RunSummary,
+    Say,
+    StreamStats,
+    load_method,
+    print_message,
+    resolve_weights,
+)
+from kittishape.tracklets import Tracklet
+
+EMBEDDED_DEFAULT_SEQS = (17,)  # what ``--seq all`` means with no KITTI root
+SUMMARY_COLUMNS = ["seq", "status", "tracklets", "frames", "ok", "too_few_points", "no_scan",
+                   "bad_scan", "pairs", "cd_x1e4", "error"]
+
+
+# ---------------------------------------------------------------------------------- sequences
+def parse_seqs(spec: str, available: Callable[[], list[int]]) -> list[int]:
+    """``12``, ``0-20``, ``1,4,12`` (and mixes such as ``1,4-6``) or ``all`` → sorted sequence
+    numbers; ``available()`` lists the sequences ``all`` stands for."""
+    s = str(spec).strip().lower()
+    if s == "all":
+        seqs = sorted(set(available()))
+        if not seqs:
+            raise UserError("--seq all: no sequences with velodyne scans found")
+        return seqs
+    out: set[int] = set()
+    for part in s.split(","):
+        m = re.fullmatch(r"\s*(\d{1,4})\s*(?:-\s*(\d{1,4})\s*)?", part)
+        if m is None:
+            raise UserError(f"--seq {spec!r}: expected a number (12), a range (0-20), a list "
+                            "(1,4,12) or all")
+        a = int(m.group(1))
+        b = int(m.group(2)) if m.group(2) is not None else a
+        if b < a:
+            raise UserError(f"--seq {spec!r}: range {a}-{b} runs backwards")
+        out.update(range(a, b + 1))
+    return sorted(out)
+
+
+def available_sequences(root: Path, split: str = "training") -> list[int]:
+    """Sequences with at least one scan under ``root/split/velodyne/SSSS/``."""
+    base = Path(root) / split / "velodyne"
+    if not base.is_dir():
+        return []
+    return sorted(int(d.name) for d in base.iterdir()
+                  if re.fullmatch(r"\d{4}", d.name) and d.is_dir() and any(d.glob("*.bin")))
+
+
+# ------------------------------------------------------------------------------ the work units
+@dataclass
+class BatchOptions:
+    workers: int = 1  # > 1: a Dask LocalCluster of this many processes
+    scheduler: str | None = None  # tcp://HOST:PORT of an existing Dask scheduler
+    strict: bool = False  # a bad scan fails its sequence instead of being recorded
+    overwrite: bool = False
+    quiet: bool = False
+    group_frames: int = 4000  # box-frames per unit of work (0: one unit per sequence)
+
+
+@dataclass
+class SeqOutcome:
+    """How one sequence went (``status``: done, failed or no_tracks)."""
+
+    seq: int
+    status: str
+    error: str = ""
+    summary: RunSummary | None = None
+    seconds: float = 0.0
+
+    @property
+    def name(self) -> str:
+        return f"{self.seq:04d}"
+
+
+@dataclass
+class _Plan:
+    index: int
+    cfg: PipelineConfig
+    groups: list[list[str]]  # tracklet keys of each unit of work (pending ones only)
+    frames: list[int]  # pending box-frames of each group (for the progress bar)
+    pipeline: CompletionPipeline
+    stats: StreamStats = field(default_factory=StreamStats)
+    errors: list[str] = field(default_factory=list)
+    left: int = 0
+    started: float = 0.0
+
+
+@dataclass
+class GroupResult:
+    """What a unit of work sends back: counts, the first error, and its messages."""
+
+    stats: StreamStats
+    error: str | None
+    messages: list[tuple[str, str]]
+    pid: int
+    method_loads: int
+
+
+@dataclass
+class BatchResult:
+    out: Path
+    outcomes: list[SeqOutcome]
+    seconds: float
+    engine: str
+
+    @property
+    def failed(self) -> list[SeqOutcome]:
+        return [o for o in self.outcomes if o.status == "failed"]
+
+
+def group_tracklets(tracklets: list[Tracklet], group_frames: int) -> list[list[str]]:
+    """Cut tracklets (in order) into groups of about ``group_frames`` box-frames each."""
+    if group_frames <= 0:
+        return [[t.key for t in tracklets]]
+    groups: list[list[str]] = [[]]
+    n = 0
+    for t in tracklets:
+        if n >= group_frames:
+            groups.append([])
+            n = 0
+        groups[-1].append(t.key)
+        n += len(t.rows)
+    return groups
+
+
+# --------------------------------------------------------------------- per-process method cache
+_METHODS: dict[tuple, CompletionMethod] = {}
+_METHODS_LOCK = threading.Lock()
+_LOADS = 0
+
+
+def cached_method(cfg: PipelineConfig) -> CompletionMethod:
+    """The run's method, built once per process (a Dask worker loads the network once)."""
+    global _LOADS
+    weights, sha = resolve_weights(cfg)
+    key = (cfg.method, str(weights), sha, cfg.precision, cfg.n_out)
+    with _METHODS_LOCK:
+        m = _METHODS.get(key)
+        if m is None:
+            m = _METHODS[key] = load_method(cfg)
+            _LOADS += 1
+        return m
+
+
+def run_group(cfg: PipelineConfig, keys: list[str], strict: bool, weights_sha256: str | None,
+              quiet: bool = True, label: str | None = None, say: Say | None = None
+              ) -> GroupResult:
+    """One unit of work: stream the given tracklets of one sequence (in any process).
+
+    With ``say`` None (a Dask worker) messages are sent back in the result and no progress
+    bar is drawn; otherwise they go to ``say`` as they come, with a bar labelled ``label``.
+    """
+    import os
+
+    messages: list[tuple[str, str]] = []
+    sink = say or (lambda kind, msg: messages.append((kind, msg)))
+    stats, error = StreamStats(), None
+    try:
+        if resolve_weights(cfg)[1] != weights_sha256:
+            raise UserError(f"the weights at {cfg.weights} differ from the ones the run "
+                            "started with (a worker sees another file?)")
+        p = CompletionPipeline(cfg, quiet=quiet, method=cached_method(cfg), strict=strict,
+                               say=sink, lock=False)
+        p.bars = say is not None
+        if label:
+            p.label = label
+        want = set(keys)
+        stats = p.stream([t for t in p.tracklets if t.key in want])
+    except UserError as e:
+        error = str(e)
+    return GroupResult(stats, error, messages, os.getpid(), _LOADS)
+
+
+def finish_sequence(cfg: PipelineConfig, stats: StreamStats, error: str | None, skipped: int
+                    ) -> tuple[RunSummary | None, str | None]:
+    """Write a sequence's tables and run.json (in any process); returns the summary, or the
+    error that stopped it."""
+    try:
+        p = CompletionPipeline(cfg, quiet=True, lock=False)
+        p.skipped = skipped
+        return p.finish(stats, error), None
+    except UserError as e:
+        return None, str(e)
+
+
+# ---------------------------------------------------------------------------------- the driver
+def run_batch(base: PipelineConfig, seqs: list[int], opts: BatchOptions,
+              points: int | None = None, say: Say = print_message) -> BatchResult:
+    """Complete every sequence in ``seqs`` into ``base.out`` (see the module docstring).
+
+    Args:
+        base: the settings shared by every sequence (its ``seq`` is replaced).
+        points: input points per frame; None: the network's (``temporal``), else 2048.
+
+    Raises:
+        UserError: for problems with the run as a whole (results folder, lock, weights,
+            options, no tracks in any sequence); a sequence's own problems are outcomes.
+    """
+    from kittishape.lock import RunLock
+
+    t0 = time.perf_counter()
+    out = Path(base.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file, not a folder")
+    if opts.scheduler and opts.workers > 1:
+        raise UserError("give --workers (a local cluster) or --scheduler (an existing one), "
+                        "not both")
+    weights, sha = resolve_weights(base)
+    if weights is not None:
+        base = replace(base, weights=str(weights))
+    method = cached_method(base)  # bad weights: a usage error before any work
+    net = getattr(method, "net", None)
+    n_in = getattr(getattr(net, "cfg", None), "n_points", None)
+    base = replace(base, crop=replace(base.crop, n_points=points or n_in or 2048))
+    with RunLock(out) as lock:
+        if lock.stale_owner and not opts.quiet:
+            say("note", f"{out}: took over the lock of a run that died (pid "
+                        f"{lock.stale_owner.get('pid')})")
+        outcomes: dict[int, SeqOutcome] = {}
+        plans = _plan(base, seqs, opts, method, say, outcomes)
+        if not plans and outcomes and all(o.status == "no_tracks" for o in outcomes.values()):
+            first = outcomes[seqs[0]]
+            raise NoTracksError(first.error if len(seqs) == 1 else
+                                f"no tracks in any of the {len(seqs)} sequences "
+                                f"(first: {first.error})")
+        if opts.workers > 1 or opts.scheduler:
+            engine = _execute_dask(plans, opts, sha, say, outcomes)
+        else:
+            engine = "serial"
+            _execute_serial(plans, opts, sha, say, outcomes)
+        result = BatchResult(out, [outcomes[s] for s in seqs], time.perf_counter() - t0, engine)
+        write_summary(result)
+    return result
+
+
+def _plan(base: PipelineConfig, seqs: list[int], opts: BatchOptions, method: CompletionMethod,
+          say: Say, outcomes: dict[int, SeqOutcome]) -> list[_Plan]:
+    plans = []
+    for s in seqs:
+        cfg = replace(base, seq=s)
+        try:  # the sequence's own data: calib, tracks (a failure here fails this sequence)
+            p = CompletionPipeline(cfg, quiet=opts.quiet, overwrite=opts.overwrite, method=method,
+                                   strict=opts.strict, say=say, lock=False)
+            _ = p.tracklets
+        except NoTracksError as e:
+            outcomes[s] = SeqOutcome(s, "no_tracks", str(e))
+            if not opts.quiet:
+                say("note", f"{e}: nothing to complete")
+            continue
+        except UserError as e:
+            outcomes[s] = SeqOutcome(s, "failed", str(e))
+            say("error", f"sequence {s:04d} failed: {e}")
+            continue
+        # the output folder (settings guard, --overwrite): a problem here is a usage error
+        pending = {t.key for t in p.prepare()}
+        groups, frames = [], []
+        rows = {t.key: len(t.rows) for t in p.tracklets}
+        for g in group_tracklets(p.tracklets, opts.group_frames):
+            keys = [k for k in g if k in pending]
+            if keys:
+                groups.append(keys)
+                frames.append(sum(rows[k] for k in keys))
+        plans.append(_Plan(len(plans), cfg, groups, frames, p, left=len(groups)))
+    return plans
+
+
+def _outcome(plan: _Plan, summary: RunSummary | None, finish_error: str | None, say: Say,
+             seconds: float) -> SeqOutcome:
+    errors = plan.errors + ([finish_error] if finish_error else [])
+    seq = plan.cfg.seq
+    if errors:
+        say("error", f"sequence {seq:04d} failed: {errors[0]}")
+        return SeqOutcome(seq, "failed", errors[0], summary, seconds)
+    return SeqOutcome(seq, "done", "", summary, seconds)
+
+
+def _execute_serial(plans: list[_Plan], opts: BatchOptions, sha: str | None, say: Say,
+                    outcomes: dict[int, SeqOutcome]) -> None:
+    for plan in plans:
+        t0 = time.perf_counter()
+        for g, keys in enumerate(plan.groups):
+            label = plan.pipeline.label
+            if len(plans) > 1:
+                label = f"{plan.cfg.seq:04d} ({plan.index + 1}/{len(plans)}) {plan.cfg.method}"
+            if len(plan.groups) > 1:
+                label += f" group {g + 1}/{len(plan.groups)}"
+            res = run_group(plan.cfg, keys, opts.strict, sha, quiet=opts.quiet, label=label,
+                            say=say)
+            plan.stats = plan.stats.add(res.stats)
+            if res.error:
+                plan.errors.append(res.error)
+                break  # the sequence failed: finish what is done, go on with the next one
+        summary, err = finish_sequence(plan.cfg, plan.stats, plan.errors[0] if plan.errors
+                                       else None, plan.pipeline.skipped)
+        outcomes[plan.cfg.seq] = _outcome(plan, summary, err, say, time.perf_counter() - t0)
+
+
+def _execute_dask(plans: list[_Plan], opts: BatchOptions, sha: str | None, say: Say,
+                  outcomes: dict[int, SeqOutcome]) -> str:
+    """The same units of work as the serial path, on a Dask cluster (local or existing)."""
+    import logging
+
+    from dask.distributed import Client, LocalCluster, as_completed
+
+    from kittishape import progress
+
+    cluster = None
+    try:
+        if opts.scheduler:
+            try:
+                client = Client(opts.scheduler, timeout="20s")
+            except (OSError, TimeoutError, ValueError, TypeError) as e:
+                raise UserError(f"cannot reach the Dask scheduler at {opts.scheduler} ({e})"
+                                ) from None
+            engine = f"dask scheduler {opts.scheduler}"
+        else:
+            cluster = LocalCluster(n_workers=opts.workers, threads_per_worker=1, processes=True,
+                                   host="127.0.0.1", dashboard_address=None,
+                                   silence_logs=logging.ERROR)
+            client = Client(cluster)
+            engine = f"dask LocalCluster, {opts.workers} workers"
+        owner: dict[str, tuple[_Plan, str, int]] = {}
+        futures = []
+        for plan in plans:
+            plan.started = time.perf_counter()
+            for keys, n in zip(plan.groups, plan.frames):
+                f = client.submit(run_group, plan.cfg, keys, opts.strict, sha, opts.quiet,
+                                  pure=False, priority=-plan.index)
+                owner[f.key] = (plan, "group", n)
+                futures.append(f)
+            if not plan.groups:
+                f = client.submit(finish_sequence, plan.cfg, plan.stats, None,
+                                  plan.pipeline.skipped, pure=False, priority=1)
+                owner[f.key] = (plan, "finish", 0)
+                futures.append(f)
+        total = sum(sum(p.frames) for p in plans)
+        label = f"{len(plans)} sequence(s), {engine}"
+        with progress.bar(length=max(total, 1), label=label, quiet=opts.quiet) as bar:
+            pending = as_completed(futures)
+            for f in pending:
+                plan, kind, n = owner.pop(f.key)
+                if kind == "finish":
+                    summary, err = f.result()
+                    outcomes[plan.cfg.seq] = _outcome(plan, summary, err, say,
+                                                      time.perf_counter() - plan.started)
+                    continue
+                res: GroupResult = f.result()
+                for k, msg in res.messages:
+                    say(k, msg)
+                bar.update(n)
+                plan.stats = plan.stats.add(res.stats)
+                if res.error:
+                    plan.errors.append(res.error)
+                plan.left -= 1
+                if plan.left == 0:
+                    ff = client.submit(finish_sequence, plan.cfg, plan.stats,
+                                       plan.errors[0] if plan.errors else None,
+                                       plan.pipeline.skipped, pure=False, priority=1)
+                    owner[ff.key] = (plan, "finish", 0)
+                    pending.add(ff)
+        client.close()
+        return engine
+    finally:
+        if cluster is not None:
+            cluster.close()
+
+
+# --------------------------------------------------------------------------------- the summary
+def sequence_row(outcome: SeqOutcome, out: Path) -> dict:
+    """One summary row, from the sequence's files (so a resumed run writes the same row)."""
+    import pandas as pd
+
+    row = dict.fromkeys(SUMMARY_COLUMNS, "")
+    row.update(seq=outcome.name, status=outcome.status, error=outcome.error)
+    d = out / outcome.name
+    frames = _read_csv(d / "frames.csv")
+    cons = _read_csv(d / "consistency.csv")
+    if frames is not None and "status" in frames:
+        counts = frames.status.value_counts()
+        row.update(tracklets=frames.tracklet.nunique(), frames=len(frames),
+                   **{s: int(counts.get(s, 0)) for s in
+                      ("ok", "too_few_points", "no_scan", "bad_scan")})
+    if cons is not None and "cd_x1e4" in cons:
+        row.update(pairs=len(cons), cd_x1e4=float(cons.cd_x1e4.mean()) if len(cons) else "")
+    return {k: (v if not (isinstance(v, float) and pd.isna(v)) else "") for k, v in row.items()}
+
+
+def _read_csv(p: Path):
+    import pandas as pd
+
+    if not p.is_file():
+        return None
+    try:
+        return pd.read_csv(p, dtype={"tracklet": str}, keep_default_na=True)
+    except (ValueError, OSError, UnicodeDecodeError, pd.errors.ParserError):
+        return None
+
+
+def summary_table(result: BatchResult):
+    import pandas as pd
+
+    return pd.DataFrame([sequence_row(o, result.out) for o in result.outcomes],
+                        columns=SUMMARY_COLUMNS)
+
+
+def write_summary(result: BatchResult) -> Path:
+    from kittishape.formats.atomic import atomic_write_text
+
+    p = result.out / "summary.csv"
+    atomic_write_text(p, summary_table(result).to_csv(index=False, float_format="%.6g"))
+    return p
+
+
+def format_summary_table(result: BatchResult) -> str:
+    """The per-sequence table printed at the end of a run, with a totals line."""
+    t = summary_table(result)
+    cols = ["seq", "status", "tracklets", "ok", "too_few_points", "no_scan", "bad_scan",
+            "pairs", "cd_x1e4"]
+    heads = ["seq", "status", "tracklets", "ok", "few_pts", "no_scan", "bad_scan", "pairs",
+             "CD x1e4"]
+    widths = [6, 10, 10, 8, 8, 8, 9, 7, 9]
+
+    def cell(v, w, i):
+        if isinstance(v, float):
+            v = f"{v:.2f}"
+        return f"{v!s:<{w}}" if i < 2 else f"{v!s:>{w}}"
+
+    lines = ["".join(cell(h, w, i) for i, (h, w) in enumerate(zip(heads, widths)))]
+    lines.append("-" * len(lines[0]))
+    secs = {o.name: o.seconds for o in result.outcomes}
+    for r in t.itertuples(index=False):
+        d = r._asdict()
+        line = "".join(cell(d[c], w, i) for i, (c, w) in enumerate(zip(cols, widths)))
+        lines.append(line + (f"  {secs[r.seq]:.0f} s" if secs.get(r.seq) else ""))
+    num = {c: int(sum(int(v) for v in t[c] if v != "")) for c in cols[2:8]}
+    n_failed = len(result.failed)
+    lines.append("-" * len(lines[0]))
+    lines.append(f"{len(t)} sequence(s): {n_failed} failed, {num['bad_scan']} bad scan frame(s), "
+                 f"{num['ok']} frame(s) completed, {num['pairs']} pair(s); "
+                 f"{result.seconds:.0f} s ({result.engine})")
+    return "\n".join(lines)
