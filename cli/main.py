@@ -212,17 +212,18 @@ def consistency(run_dirs, seq, save) -> None:
     from kittishape.consistency import consistency_table, format_summary, summarise
     from kittishape.formats.atomic import atomic_write_text
 
-    tables = {}
+    tables, computed = {}, []
     for rd in run_dirs:
         seq_dirs = _seq_dirs(rd, seq)
         parts = []
         for sd in seq_dirs:
             t = consistency_table(sd)
-            if save:
-                atomic_write_text(sd / "consistency.csv", t.to_csv(index=False,
-                                                                   float_format="%.6g"))
+            computed.append((sd, t))
             parts.append(t)
         tables[_run_name(rd, seq_dirs, tables)] = pd.concat(parts, ignore_index=True)
+    if save:  # only once every folder has been read: an error leaves every file as it was
+        for sd, t in computed:
+            atomic_write_text(sd / "consistency.csv", t.to_csv(index=False, float_format="%.6g"))
     click.echo("CD x1e4 between consecutive outputs (groups of 5 frames)")
     click.echo(format_summary(summarise(tables)))
 
@@ -248,8 +249,10 @@ def _run_name(rd: Path, seq_dirs: list[Path], taken: dict) -> str:
 
     cfg = seq_dirs[0] / "config.json"
     name = rd.name
-    if cfg.is_file():
-        name = json.loads(cfg.read_text()).get("identity", {}).get("method", name)
+    try:
+        name = str(json.loads(cfg.read_text(encoding="utf-8"))["identity"]["method"])
+    except (OSError, ValueError, KeyError, TypeError):
+        pass  # no or a damaged config.json: the folder's name will do
     while name in taken:
         name = f"{name}'"
     return name
@@ -271,8 +274,9 @@ def simulate(seq, root, n_frames, cars, seed, overwrite, quiet) -> None:
 
     if (root / "training" / "velodyne" / f"{seq:04d}").exists() and not overwrite:
         raise UserError(f"{root}: sequence {seq:04d} exists: pass --overwrite")
-    with click.progressbar(length=n_frames, label=f"simulating {seq:04d}", file=sys.stderr,
-                           hidden=quiet) as bar:
+    from kittishape import progress
+
+    with progress.bar(length=n_frames, label=f"simulating {seq:04d}", quiet=quiet) as bar:
         rep = simulate_sequence(root, seq, n_frames, cars, seed, progress=lambda _f: bar.update(1))
     click.echo(f"{rep.frames} scans, {rep.cars} cars, {rep.points_per_scan:.0f} points/scan, "
                f"{rep.gt_rows} labels, {rep.tracker_rows} tracker rows in {rep.seconds:.1f} s "
@@ -294,14 +298,14 @@ def make_data(out, n_train, n_val, n_test, seed, workers, dense, quiet) -> None:
     partials each, 2048-point ground truth; sharded, resumable (existing shards are kept)."""
     import time
 
+    from kittishape import progress
     from kittishape.datasets.simcars import SHARD, write_split
 
     t0 = time.perf_counter()
     total = 0
     for split, n in (("train", n_train), ("val", n_val), ("test", n_test)):
         shards = (n + SHARD - 1) // SHARD
-        with click.progressbar(length=shards, label=f"{split:5s}", file=sys.stderr,
-                               hidden=quiet) as bar:
+        with progress.bar(length=shards, label=f"{split:5s}", quiet=quiet) as bar:
             made = write_split(out, split, n, seed, workers, dense, progress=lambda: bar.update(1))
         total += min(made * SHARD, n)
     dt = time.perf_counter() - t0

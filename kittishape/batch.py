@@ -138,6 +138,7 @@ class BatchResult:
     outcomes: list[SeqOutcome]
     seconds: float
     engine: str
+    method_loads: dict[int, int] = field(default_factory=dict)  # per process id (Dask)
 
     @property
     def failed(self) -> list[SeqOutcome]:
@@ -259,12 +260,14 @@ def run_batch(base: PipelineConfig, seqs: list[int], opts: BatchOptions,
             raise NoTracksError(first.error if len(seqs) == 1 else
                                 f"no tracks in any of the {len(seqs)} sequences "
                                 f"(first: {first.error})")
+        loads: dict[int, int] = {}
         if opts.workers > 1 or opts.scheduler:
-            engine = _execute_dask(plans, opts, sha, say, outcomes)
+            engine = _execute_dask(plans, opts, sha, say, outcomes, loads)
         else:
             engine = "serial"
             _execute_serial(plans, opts, sha, say, outcomes)
-        result = BatchResult(out, [outcomes[s] for s in seqs], time.perf_counter() - t0, engine)
+        result = BatchResult(out, [outcomes[s] for s in seqs], time.perf_counter() - t0, engine,
+                             loads)
         write_summary(result)
     return result
 
@@ -332,9 +335,10 @@ def _execute_serial(plans: list[_Plan], opts: BatchOptions, sha: str | None, say
 
 
 def _execute_dask(plans: list[_Plan], opts: BatchOptions, sha: str | None, say: Say,
-                  outcomes: dict[int, SeqOutcome]) -> str:
+                  outcomes: dict[int, SeqOutcome], loads: dict[int, int]) -> str:
     """The same units of work as the serial path, on a Dask cluster (local or existing)."""
     import logging
+    import warnings
 
     from dask.distributed import Client, LocalCluster, as_completed
 
@@ -343,18 +347,20 @@ def _execute_dask(plans: list[_Plan], opts: BatchOptions, sha: str | None, say: 
     cluster = None
     try:
         if opts.scheduler:
-            try:
-                client = Client(opts.scheduler, timeout="20s")
-            except (OSError, TimeoutError, ValueError, TypeError) as e:
-                raise UserError(f"cannot reach the Dask scheduler at {opts.scheduler} ({e})"
-                                ) from None
+            address = opts.scheduler
             engine = f"dask scheduler {opts.scheduler}"
         else:
-            cluster = LocalCluster(n_workers=opts.workers, threads_per_worker=1, processes=True,
-                                   host="127.0.0.1", dashboard_address=None,
-                                   silence_logs=logging.ERROR)
-            client = Client(cluster)
+            with warnings.catch_warnings():  # "port 8787 in use": its health page moves
+                warnings.filterwarnings("ignore", message="Port .* is already in use")
+                cluster = LocalCluster(n_workers=opts.workers, threads_per_worker=1,
+                                       processes=True, host="127.0.0.1", dashboard_address=None,
+                                       silence_logs=logging.ERROR)
+            address = cluster.scheduler_address
             engine = f"dask LocalCluster, {opts.workers} workers"
+        try:  # one path from here on: a client of the scheduler at that address
+            client = Client(address)  # waits up to distributed.comm.timeouts.connect
+        except (OSError, TimeoutError, ValueError, TypeError) as e:
+            raise UserError(f"cannot reach the Dask scheduler at {address} ({e})") from None
         owner: dict[str, tuple[_Plan, str, int]] = {}
         futures = []
         for plan in plans:
@@ -381,6 +387,7 @@ def _execute_dask(plans: list[_Plan], opts: BatchOptions, sha: str | None, say: 
                                                       time.perf_counter() - plan.started)
                     continue
                 res: GroupResult = f.result()
+                loads[res.pid] = res.method_loads
                 for k, msg in res.messages:
                     say(k, msg)
                 bar.update(n)

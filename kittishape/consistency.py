@@ -30,10 +30,7 @@ def consistency_table(seq_dir: Path, frames: pd.DataFrame | None = None) -> pd.D
     """
     seq_dir = Path(seq_dir)
     if frames is None:
-        p = seq_dir / "frames.csv"
-        if not p.is_file():
-            raise UserError(f"{seq_dir}: no frames.csv (not a finished kittishape run)")
-        frames = pd.read_csv(p, dtype={"tracklet": str})
+        frames = read_frames(seq_dir)
     ok = frames[frames.status == "ok"].sort_values(["tracklet", "frame"])
     rows = []
     for key, g in ok.groupby("tracklet", sort=False):
@@ -45,10 +42,7 @@ def consistency_table(seq_dir: Path, frames: pd.DataFrame | None = None) -> pd.D
                 continue
             for j in (i, i + 1):
                 if j not in clouds:
-                    path = seq_dir / plys[j]
-                    if not path.is_file():
-                        raise UserError(f"{path}: listed in frames.csv but missing")
-                    clouds[j] = read_ply(path)
+                    clouds[j] = _read_output(seq_dir / plys[j])
             rows.append({
                 "track_id": int(g.track_id.iloc[0]), "tracklet": str(key), "group": i // GROUP,
                 "frame_a": int(fr[i]), "frame_b": int(fr[i + 1]), "pair": PAIRS[i % GROUP],
@@ -56,6 +50,70 @@ def consistency_table(seq_dir: Path, frames: pd.DataFrame | None = None) -> pd.D
             })
             clouds.pop(i - 1, None)
     return pd.DataFrame(rows, columns=COLUMNS)
+
+
+FRAME_NEEDS = ("track_id", "tracklet", "frame", "status", "ply")
+
+
+def read_frames(seq_dir: Path) -> pd.DataFrame:
+    """``SSSS/frames.csv``, checked: readable, the needed columns, whole rows, and as many rows
+    as the tracklets' ``track.json`` files hold (a truncated table is an error, not 0 pairs)."""
+    p = Path(seq_dir) / "frames.csv"
+    if not p.is_file():
+        raise UserError(f"{seq_dir}: no frames.csv (not a finished kittishape run)")
+    try:
+        frames = pd.read_csv(p, dtype={"tracklet": str, "status": str, "ply": str})
+    except (ValueError, OSError, UnicodeDecodeError, pd.errors.ParserError) as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise UserError(f"{p}: unreadable ({msg})") from None
+    missing = [c for c in FRAME_NEEDS if c not in frames.columns]
+    if missing:
+        raise UserError(f"{p}: truncated or not a kittishape frames table (no column "
+                        f"{', '.join(missing)})")
+    for c in ("track_id", "frame"):
+        v = pd.to_numeric(frames[c], errors="coerce")
+        if v.isna().any() or (v % 1 != 0).any():
+            raise UserError(f"{p}: damaged row (column {c} is not an integer): rerun "
+                            "kittishape complete to rebuild it")
+        frames[c] = v.astype(np.int64)
+    ok = frames.status == "ok"
+    if frames.status.isna().any() or frames.tracklet.isna().any() or frames.ply[ok].isna().any():
+        raise UserError(f"{p}: damaged or truncated rows: rerun kittishape complete to "
+                        "rebuild it")
+    expect = _records_on_disk(Path(seq_dir))
+    if expect is not None and expect != len(frames):
+        raise UserError(f"{p} lists {len(frames)} rows but the tracklets' track.json files "
+                        f"hold {expect} (truncated?): rerun kittishape complete to rebuild it")
+    return frames
+
+
+def _records_on_disk(seq_dir: Path) -> int | None:
+    """Rows that the finished tracklets hold, or None if that cannot be told."""
+    import json
+
+    n, found = 0, False
+    for tj in seq_dir.glob("*/track.json"):
+        try:
+            recs = json.loads(tj.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None
+        if not isinstance(recs, list):
+            return None
+        n += len(recs)
+        found = True
+    return n if found else None
+
+
+def _read_output(path: Path) -> np.ndarray:
+    """A completed shape listed in frames.csv: present, with points, all finite."""
+    if not path.is_file():
+        raise UserError(f"{path}: listed in frames.csv but missing")
+    pts = read_ply(path)
+    if not len(pts):
+        raise UserError(f"{path}: PLY has no points")
+    if not np.isfinite(pts).all():
+        raise UserError(f"{path}: PLY holds NaN or infinite coordinates")
+    return pts
 
 
 def summarise(tables: dict[str, pd.DataFrame]) -> pd.DataFrame:

@@ -15,7 +15,6 @@ Tables VII and IX); the main temporal and baseline runs over ``frames`` (10, Tab
 
 from __future__ import annotations
 
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from kittishape import progress
 from kittishape.datasets.simcars import SimCarsDataset
 from kittishape.frames import resample
 from kittishape.loss.emd import emd_corresponding
@@ -105,11 +105,11 @@ def evaluate(cfg: EvalConfig, quiet: bool = False) -> dict[str, pd.DataFrame]:
 
     def note(msg: str) -> None:
         if not quiet:
-            print(f"[{time.perf_counter() - t0:6.0f} s] {msg}", file=sys.stderr)
+            progress.note(f"[{time.perf_counter() - t0:6.0f} s] {msg}")
 
     n_pts = method.net.cfg.n_points
     rows, align_rows, input_rows = [], [], []
-    for d in range(cfg.draws):
+    for d in progress.track(range(cfg.draws), "evaluating (draws)", quiet):
         ds = SimCarsDataset(Path(cfg.data), "test", n_frames=cfg.frames, n_points=n_pts,
                             kind=cfg.kind, first_frames=True, seed=cfg.seed + 1000 * d,
                             limit=cfg.shapes)

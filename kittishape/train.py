@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from kittishape import progress
 from kittishape.datasets.simcars import SimCarsDataset
 from kittishape.loss import chamfer_distance, emd_corresponding, laplacian_loss, translation_huber
 from kittishape.model.config import PRESETS, ModelConfig
@@ -135,6 +136,7 @@ def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = 
     rng = np.random.default_rng([cfg.seed, step])
     batches = None
     t_start = time.perf_counter() - elapsed
+    bar = progress.Steps(cfg.steps, step, f"stage {cfg.stage}", quiet)
     while step < cfg.steps:
         if batches is None:
             ds.epoch = step
@@ -153,6 +155,7 @@ def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = 
         opt.step()
         sched.step()
         step += 1
+        bar.advance(loss=loss.detach())
         if step % cfg.log_every == 0 or step == cfg.steps:
             el = time.perf_counter() - t_start
             terms = {k: float(v.detach()) for k, v in terms.items()}
@@ -164,9 +167,9 @@ def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = 
             writer.writerow(row)
             log.flush()
             if not quiet:
-                print(f"stage {cfg.stage} step {step}/{cfg.steps} loss {loss:.4f} "
-                      + " ".join(f"{k} {v:.4f}" for k, v in terms.items())
-                      + f" [{el:.0f} s]", file=sys.stderr)
+                progress.note(f"stage {cfg.stage} step {step}/{cfg.steps} loss {loss:.4f} "
+                              + " ".join(f"{k} {v:.4f}" for k, v in terms.items())
+                              + f" [{el:.0f} s]")
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
             _checkpoint(ckpt_path, net, opt, sched, step, time.perf_counter() - t_start)
             save_weights(net, out_path, _info(cfg, weights, step, time.perf_counter() - t_start,

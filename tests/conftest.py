@@ -64,3 +64,37 @@ def tiny_root(tmp_path: Path, tiny_calib: Calib) -> Path:
         write_velodyne(base / "velodyne" / "0003" / f"{frame:06d}.bin",
                        np.c_[pts, np.zeros(len(pts))])
     return tmp_path / "kitti"
+
+
+def make_sequence(root: Path, seq: int, n_frames: int, calib: Calib, cars: int = 2,
+                  score: float | None = None, seed: int = 0, stagger: int = 0) -> Path:
+    """A quick synthetic KITTI sequence (no ray casting): ``cars`` cars driving past, points in
+    their boxes plus clutter; label_02 and (with ``score``) tracker data_0. Car ``c`` leaves
+    ``stagger * c`` frames before the end. Returns ``root``."""
+    from kittishape.boxes import object_to_velo, transform
+    from kittishape.formats.kitti import read_label_02
+
+    base = root / "training"
+    name = f"{seq:04d}"
+    write_calib(base / "calib" / f"{name}.txt", calib)
+    lines = [car_label(f, 10 + c, -4.0 + 4.0 * c + 0.05 * f, 12.0 + 3 * c + 0.4 * f,
+                       ry=0.2 + 0.5 * c)
+             for c in range(cars) for f in range(n_frames - stagger * c)]
+    (base / "label_02").mkdir(parents=True, exist_ok=True)
+    (base / "label_02" / f"{name}.txt").write_text("\n".join(lines) + "\n")
+    if score is not None:
+        (base / "tracker" / "data_0").mkdir(parents=True, exist_ok=True)
+        (base / "tracker" / "data_0" / f"{name}.txt").write_text(
+            "\n".join(f"{ln} {score}" for ln in lines) + "\n")
+    rows = read_label_02(base / "label_02" / f"{name}.txt")
+    rng = np.random.default_rng([seed, seq])
+    for frame in range(n_frames):
+        parts = [rng.uniform(-30, 30, (400, 3))]
+        for r in (r for r in rows if r.frame == frame):
+            obj = rng.uniform(-1, 1, (200, 3)) * [r.l / 2, r.w / 2, r.h / 2]
+            obj[:, 2] = np.abs(obj[:, 2]) * 0.9
+            parts.append(transform(obj, object_to_velo(r, calib)))
+        pts = np.concatenate(parts)
+        write_velodyne(base / "velodyne" / name / f"{frame:06d}.bin",
+                       np.c_[pts, np.zeros(len(pts))])
+    return root
