@@ -344,7 +344,7 @@ def _execute_dask(plans: list[_Plan], opts: BatchOptions, sha: str | None, say: 
 
     from kittishape import progress
 
-    cluster = None
+    cluster = client = None
     try:
         if opts.scheduler:
             address = opts.scheduler
@@ -401,9 +401,10 @@ def _execute_dask(plans: list[_Plan], opts: BatchOptions, sha: str | None, say: 
                                        plan.pipeline.skipped, pure=False, priority=1)
                     owner[ff.key] = (plan, "finish", 0)
                     pending.add(ff)
-        client.close()
         return engine
     finally:
+        if client is not None:
+            client.close()
         if cluster is not None:
             cluster.close()
 

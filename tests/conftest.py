@@ -98,3 +98,16 @@ def make_sequence(root: Path, seq: int, n_frames: int, calib: Calib, cars: int =
         write_velodyne(base / "velodyne" / name / f"{frame:06d}.bin",
                        np.c_[pts, np.zeros(len(pts))])
     return root
+
+
+# property-based tests (tests/test_fuzz.py): the same cases on every run unless asked for more
+try:
+    from hypothesis import HealthCheck, settings
+
+    settings.register_profile("kittishape", max_examples=150, deadline=None, derandomize=True,
+                              database=None, suppress_health_check=[HealthCheck.too_slow])
+    settings.register_profile("fuzz", max_examples=5000, deadline=None, database=None,
+                              suppress_health_check=[HealthCheck.too_slow])
+    settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "kittishape"))
+except ImportError:  # hypothesis is a dev dependency; tests/test_fuzz.py needs it
+    pass

@@ -108,6 +108,19 @@ def test_seq_all_finds_sequences_with_scans(tiny_calib, tmp_path):
     assert "2 of 2 sequence(s) written, 0 failed" in res.stdout
 
 
+def test_seq_all_without_root_is_the_embedded_default(tiny_calib, tmp_path, monkeypatch):
+    import kittishape.sim.embedded as embedded
+
+    root = make_sequence(tmp_path / "cache", 17, 2, tiny_calib, cars=1)
+    asked = []
+    monkeypatch.setattr(embedded, "embedded_root", lambda seq, quiet=False: asked.append(seq)
+                        or root)
+    monkeypatch.delenv("KITTISHAPE_ROOT", raising=False)
+    run("complete", "--seq", "all", "--tracks", "gt", "--method", "raw", "--out", tmp_path / "o",
+        "-q")
+    assert asked == [17] and (tmp_path / "o" / "0017" / "frames.csv").is_file()
+
+
 def test_missing_sequences_are_a_usage_error(tiny_root, tmp_path):
     res = run("complete", "--seq", "2-4", "--root", tiny_root, "--tracks", "gt", "--out",
               tmp_path / "o", ok=False)

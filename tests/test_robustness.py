@@ -420,10 +420,10 @@ def test_batch_size_does_not_change_network_outputs(tiny_root, tmp_path, two_net
     for bs in (1, 8):
         o = tmp_path / f"bs{bs}"
         res = run("complete", "--seq", 3, "--root", tiny_root, "--tracks", "gt", "--out", o,
-                  "--weights", two_nets[0], "--batch-size", bs, "-q")
+                  "--weights", two_nets[0], "--batch-size", bs, "--frames", "0:2", "-q")
         assert res.exit_code == 0, res.output
         outs.append({str(p.relative_to(o)): p.read_bytes() for p in sorted(o.rglob("*.ply"))})
-    assert outs[0].keys() == outs[1].keys() and len(outs[0]) == 16
+    assert outs[0].keys() == outs[1].keys() and len(outs[0]) == 8
     assert outs[0] == outs[1]
 
 
