@@ -46,7 +46,8 @@ from kittishape.tracklets import Tracklet
 
 EMBEDDED_DEFAULT_SEQS = (17,)  # what ``--seq all`` means with no KITTI root
 SUMMARY_COLUMNS = ["seq", "status", "tracklets", "frames", "ok", "too_few_points", "no_scan",
-                   "bad_scan", "pairs", "cd_x1e4", "error"]
+                   "bad_scan", "bad_scans", "pairs", "cd_x1e4", "error"]  # rows by status;
+# bad_scans: distinct scans that were bad
 
 
 # ---------------------------------------------------------------------------------- sequences
@@ -422,6 +423,7 @@ def sequence_row(outcome: SeqOutcome, out: Path) -> dict:
     if frames is not None and "status" in frames:
         counts = frames.status.value_counts()
         row.update(tracklets=frames.tracklet.nunique(), frames=len(frames),
+                   bad_scans=frames.frame[frames.status == "bad_scan"].nunique(),
                    **{s: int(counts.get(s, 0)) for s in
                       ("ok", "too_few_points", "no_scan", "bad_scan")})
     if cons is not None and "cd_x1e4" in cons:
@@ -458,11 +460,11 @@ def write_summary(result: BatchResult) -> Path:
 def format_summary_table(result: BatchResult) -> str:
     """The per-sequence table printed at the end of a run, with a totals line."""
     t = summary_table(result)
-    cols = ["seq", "status", "tracklets", "ok", "too_few_points", "no_scan", "bad_scan",
+    cols = ["seq", "status", "tracklets", "ok", "too_few_points", "no_scan", "bad_scans",
             "pairs", "cd_x1e4"]
-    heads = ["seq", "status", "tracklets", "ok", "few_pts", "no_scan", "bad_scan", "pairs",
+    heads = ["seq", "status", "tracklets", "ok", "few_pts", "no_scan", "bad_scans", "pairs",
              "CD x1e4"]
-    widths = [6, 10, 10, 8, 8, 8, 9, 7, 9]
+    widths = [6, 10, 10, 8, 8, 8, 10, 7, 9]
 
     def cell(v, w, i):
         if isinstance(v, float):
@@ -479,7 +481,7 @@ def format_summary_table(result: BatchResult) -> str:
     num = {c: int(sum(int(v) for v in t[c] if v != "")) for c in cols[2:8]}
     n_failed = len(result.failed)
     lines.append("-" * len(lines[0]))
-    lines.append(f"{len(t)} sequence(s): {n_failed} failed, {num['bad_scan']} bad scan frame(s), "
+    lines.append(f"{len(t)} sequence(s): {n_failed} failed, {num['bad_scans']} bad scan(s), "
                  f"{num['ok']} frame(s) completed, {num['pairs']} pair(s); "
                  f"{result.seconds:.0f} s ({result.engine})")
     return "\n".join(lines)

@@ -443,7 +443,7 @@ class CompletionPipeline:
         except BadScanError as e:
             if self.strict:
                 raise UserError(f"{e} (--strict)") from None
-            self.warn(f"{self.seq.name} frame {frame}: bad scan ({e.reason}); recorded as "
+            self.warn(f"{self.seq.name} frame {frame}: bad scan, {e.reason}; recorded as "
                       f"bad_scan for {len(items)} track(s)")
             for tl, row in items:
                 records[tl.key].append(self._record(tl, row, "bad_scan", 0, e.reason))

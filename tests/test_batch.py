@@ -217,7 +217,8 @@ def test_corrupt_scan_mid_sequence_is_recorded(tiny_calib, tmp_path):
     assert (frames[~frames.frame.isin([2, 4])].status == "ok").all()
     assert (frames.status == "ok").sum() == 8
     summary = pd.read_csv(out / "summary.csv")
-    assert summary.bad_scan.tolist() == [4] and summary.status.tolist() == ["done"]
+    assert summary.bad_scan.tolist() == [4] and summary.bad_scans.tolist() == [2]
+    assert summary.status.tolist() == ["done"] and "2 bad scan(s)" in res.stdout
     # the state is left untouched, as for a frame with no scan: frame 3 is the same output
     (root / "training" / "velodyne" / "0004" / "000002.bin").unlink()
     (root / "training" / "velodyne" / "0004" / "000004.bin").unlink()

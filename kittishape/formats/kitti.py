@@ -102,7 +102,7 @@ def read_velodyne(path: Path) -> np.ndarray:
         raise BadScanError(path, "empty scan file (0 B)")
     if len(data) % 16:
         raise BadScanError(path, f"size {len(data)} B is not a multiple of 16 "
-                            "(N x 4 float32 expected; truncated?)")
+                                 "(truncated? N x 4 float32 expected)")
     scan = np.frombuffer(data, dtype="<f4").reshape(-1, 4).astype(np.float32)
     xyz = scan[:, :3]
     bad = ~np.isfinite(xyz).all(axis=1)
