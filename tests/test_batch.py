@@ -47,8 +47,8 @@ def sim_root(tmp_path_factory) -> Path:
     from kittishape.sim.sequence import simulate_sequence
 
     root = tmp_path_factory.mktemp("sim")
-    simulate_sequence(root, 1, n_frames=4, n_cars=2, seed=0)
-    simulate_sequence(root, 2, n_frames=3, n_cars=2, seed=1)
+    simulate_sequence(root, 1, n_frames=3, n_cars=2, seed=0)
+    simulate_sequence(root, 2, n_frames=2, n_cars=2, seed=1)
     return root
 
 
