@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from kittishape import progress
 from kittishape.datasets.simcars import SimCarsDataset
 from kittishape.loss import chamfer_distance, emd_corresponding, laplacian_loss, translation_huber
 from kittishape.model.config import PRESETS, ModelConfig
@@ -172,6 +173,7 @@ def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = 
                          "temporal", "lr", "seconds"])
     t_start = time.perf_counter() - elapsed
     last = min(cfg.steps, cfg.until) if cfg.until is not None else cfg.steps
+    bar = progress.Steps(last, step, f"stage {cfg.stage}", quiet)
     while step < last:
         batch = batch_for_step(ds, step, cfg.batch_size, cfg.seed)
         batch = {k: v.to(dev) for k, v in batch.items()}
@@ -184,7 +186,8 @@ def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = 
         opt.step()
         sched.step()
         step += 1
-        if step % cfg.log_every == 0 or step == cfg.steps:
+        bar.advance(loss=loss.detach())
+        if step % cfg.log_every == 0 or step == last:
             el = time.perf_counter() - t_start
             terms = {k: float(v.detach()) for k, v in terms.items()}
             loss = float(loss.detach())
@@ -195,9 +198,9 @@ def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = 
             writer.writerow(row)
             log.flush()
             if not quiet:
-                print(f"stage {cfg.stage} step {step}/{cfg.steps} loss {loss:.4f} "
-                      + " ".join(f"{k} {v:.4f}" for k, v in terms.items())
-                      + f" [{el:.0f} s]", file=sys.stderr)
+                progress.note(f"stage {cfg.stage} step {step}/{cfg.steps} loss {loss:.4f} "
+                              + " ".join(f"{k} {v:.4f}" for k, v in terms.items())
+                              + f" [{el:.0f} s]")
         if step % cfg.ckpt_every == 0 or step == last:
             _checkpoint(ckpt_path, net, opt, sched, step, time.perf_counter() - t_start)
             save_weights(net, out_path, _info(cfg, weights, step, time.perf_counter() - t_start,
