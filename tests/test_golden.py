@@ -1,0 +1,80 @@
+"""Golden outputs: the shipped weights on a fixed input must keep giving the stored results.
+
+``tests/data/golden_temporal_cpu.npz`` was written by the code before the neighbour-search and
+FPS rewrite (issue 7), so any op change that moves the network's output shows up here. The input
+is built from arithmetic alone (an additive recurrence, no RNG stream that could change between
+NumPy versions): 3 tracklets, 3 online steps, one with 2048 distinct points and two lifted from
+700 and 300 distinct points by repeats, as ``frames.resample`` does (FPS then picks duplicates
+and its tie rule decides the output). Regenerate (only on purpose) with
+``python -m tests.test_golden``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+GOLDEN = Path(__file__).resolve().parent / "data" / "golden_temporal_cpu.npz"
+DISTINCT = (2048, 700, 300)  # distinct points per tracklet
+STEPS = 3
+STRIDE = 4  # every 4th output point is stored (512 of 2048: control and coarse points)
+TOL = 1e-4  # max |Δ| of a point coordinate, normalised units
+
+
+def golden_input(n: int = 2048) -> np.ndarray:
+    """(STEPS, B, n, 3) float32: the visible faces of a car-sized box, moving a little."""
+    half = np.array([0.438, 0.175, 0.164])  # a 4.0 × 1.6 × 1.5 m car at diagonal 1
+    # the R3 additive recurrence (Roberts' generalised golden ratio): well spread, exact
+    g = 1.2207440846057596
+    alpha = np.array([1 / g, 1 / g**2, 1 / g**3, 1 / g**4 % 1])
+    out = np.empty((STEPS, len(DISTINCT), n, 3), np.float32)
+    for t in range(STEPS):
+        ang = np.deg2rad(4.0 * t - 3.0)
+        rot = np.array([[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]])
+        shift = np.array([0.01 * t, -0.02 + 0.005 * t, 0.003 * t])
+        for b, k in enumerate(DISTINCT):
+            u = (0.5 + np.arange(k)[:, None] * alpha + 0.1 * (b + t)) % 1.0
+            face = (u[:, 2] * 3).astype(int)  # rear, left side, roof
+            p = (u[:, :3] * 2 - 1) * half
+            p[face == 0, 0] = half[0]
+            p[face == 1, 1] = -half[1]
+            p[face == 2, 2] = half[2]
+            p += 0.004 * (u[:, 3:4] - 0.5)  # range noise
+            p = p @ rot.T + shift
+            out[t, b] = p[np.arange(n) % k]  # lifting: all points, then repeats
+    return out
+
+
+def run_golden() -> dict[str, np.ndarray]:
+    """The shipped weights, fp32, through STEPS online steps of the golden input."""
+    from kittishape.methods.temporal import TemporalMethod
+    from kittishape.model.network import TrackState
+
+    method = TemporalMethod.from_weights(precision="fp32")
+    x = torch.from_numpy(golden_input(method.net.cfg.n_points))
+    states = [TrackState() for _ in DISTINCT]
+    pts, rot, tr = [], [], []
+    for t in range(STEPS):
+        out = method.net.step(states, x[t])
+        pts.append(out.final[:, ::STRIDE].float().numpy())
+        rot.append(out.rotation.float().numpy())
+        tr.append(out.translation.float().numpy())
+    return {"points": np.stack(pts), "rotation": np.stack(rot), "translation": np.stack(tr)}
+
+
+def test_shipped_weights_reproduce_the_golden_outputs():
+    want = np.load(GOLDEN)
+    got = run_golden()
+    assert got["points"].shape == want["points"].shape == (STEPS, len(DISTINCT), 512, 3)
+    diff = np.abs(got["points"] - want["points"]).max()
+    assert diff <= TOL, f"max point difference {diff:.2e} > {TOL:.0e}"
+    np.testing.assert_allclose(got["rotation"], want["rotation"], atol=TOL, rtol=0)
+    np.testing.assert_allclose(got["translation"], want["translation"], atol=TOL, rtol=0)
+
+
+if __name__ == "__main__":
+    GOLDEN.parent.mkdir(exist_ok=True)
+    np.savez_compressed(GOLDEN, **run_golden())
+    print(f"wrote {GOLDEN} ({GOLDEN.stat().st_size} bytes)")
