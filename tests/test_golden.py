@@ -1,12 +1,18 @@
 """Golden outputs: the shipped weights on a fixed input must keep giving the stored results.
 
-``tests/data/golden_temporal_cpu.npz`` was written by the code before the neighbour-search and
-FPS rewrite (issue 7), so any op change that moves the network's output shows up here. The input
-is built from arithmetic alone (an additive recurrence, no RNG stream that could change between
-NumPy versions): 3 tracklets, 3 online steps, one with 2048 distinct points and two lifted from
-700 and 300 distinct points by repeats, as ``frames.resample`` does (FPS then picks duplicates
-and its tie rule decides the output). Regenerate (only on purpose) with
-``python -m tests.test_golden``.
+``tests/data/golden_temporal_cpu.npz`` was written by the ops as they were before the neighbour
+search and FPS rewrite (issue 7, commit a5df91a), so an op change that moves the network's output
+shows up here. The input is drawn from NumPy's legacy ``RandomState`` (its stream is frozen):
+3 tracklets, 3 online steps, one with 2048 distinct points and two lifted from 700 and 300
+distinct points by repeats, as ``frames.resample`` does (FPS then picks duplicates, so its tie
+rule decides the output).
+
+A first version of this input, an additive recurrence (a quasi-lattice), was dropped: it makes
+many near-equal neighbour distances, at which the former fp32-matmul distances picked neighbours
+by rounding (67 of ~10⁵ k-NN / ball rows differed from the exact ones, key gaps ~1e-10, and the
+output moved by up to 1.4e-3). Random input, like real crops, has no such near-ties.
+
+Regenerate (only on purpose) with ``python -m tests.test_golden``.
 """
 
 from __future__ import annotations
@@ -24,26 +30,25 @@ TOL = 1e-4  # max |Δ| of a point coordinate, normalised units
 
 
 def golden_input(n: int = 2048) -> np.ndarray:
-    """(STEPS, B, n, 3) float32: the visible faces of a car-sized box, moving a little."""
+    """(STEPS, B, n, 3) float32: noisy samples of the visible faces of a car-sized box, moving a
+    little, lifted to n points by random repeats as ``frames.resample`` does."""
     half = np.array([0.438, 0.175, 0.164])  # a 4.0 × 1.6 × 1.5 m car at diagonal 1
-    # the R3 additive recurrence (Roberts' generalised golden ratio): well spread, exact
-    g = 1.2207440846057596
-    alpha = np.array([1 / g, 1 / g**2, 1 / g**3, 1 / g**4 % 1])
+    rs = np.random.RandomState(7)  # the legacy generator: its stream is frozen across NumPy
     out = np.empty((STEPS, len(DISTINCT), n, 3), np.float32)
     for t in range(STEPS):
         ang = np.deg2rad(4.0 * t - 3.0)
         rot = np.array([[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]])
         shift = np.array([0.01 * t, -0.02 + 0.005 * t, 0.003 * t])
         for b, k in enumerate(DISTINCT):
-            u = (0.5 + np.arange(k)[:, None] * alpha + 0.1 * (b + t)) % 1.0
-            face = (u[:, 2] * 3).astype(int)  # rear, left side, roof
-            p = (u[:, :3] * 2 - 1) * half
+            p = rs.uniform(-1, 1, (k, 3)) * half
+            face = rs.randint(0, 3, k)  # rear, left side, roof
             p[face == 0, 0] = half[0]
             p[face == 1, 1] = -half[1]
             p[face == 2, 2] = half[2]
-            p += 0.004 * (u[:, 3:4] - 0.5)  # range noise
+            p += 0.003 * rs.standard_normal((k, 3))  # range noise
             p = p @ rot.T + shift
-            out[t, b] = p[np.arange(n) % k]  # lifting: all points, then repeats
+            lift = np.concatenate([np.arange(k), rs.randint(0, k, n - k)]) if k < n else None
+            out[t, b] = p if lift is None else p[lift]
     return out
 
 
