@@ -9,8 +9,8 @@ rule decides the output).
 
 A first version of this input, an additive recurrence (a quasi-lattice), was dropped: it makes
 many near-equal neighbour distances, at which the former fp32-matmul distances picked neighbours
-by rounding (67 of ~10⁵ k-NN / ball rows differed from the exact ones, key gaps ~1e-10, and the
-output moved by up to 1.4e-3). Random input, like real crops, has no such near-ties.
+by rounding: 67 of 5.5·10⁴ k-NN and ball rows differed from the exact ones, by key gaps ≤ 1e-9,
+and the output moved by up to 1.4e-3. Random input, like real crops, has no such near-ties.
 
 Regenerate (only on purpose) with ``python -m tests.test_golden``.
 """

@@ -4,28 +4,63 @@ from __future__ import annotations
 
 import torch
 
-from kittishape.ops.knn import _sq_dists
+from kittishape.ops.knn import _check_clouds, _knn_dense, _knn_tree, _use_tree
 
 
 def ball_query(centres: torch.Tensor, points: torch.Tensor, radius: float, k: int
                ) -> torch.Tensor:
     """Up to ``k`` nearest points of ``points`` within ``radius`` of every centre.
 
-    Slots with no point in the ball repeat the nearest neighbour (so every centre gets ``k``
-    indices and an empty ball still sees its closest point, as in PointNet++).
+    The k nearest points by the tie rule of :mod:`kittishape.ops.knn` (nearest first, equal
+    distances by index); a slot whose point is farther than ``radius`` (d² > radius², float64)
+    repeats slot 0, the nearest point, so every centre gets exactly ``k`` indices and an empty
+    ball still sees its closest point (PointNet++). With k > N the slots past N repeat the
+    nearest point too: the shape is always (B, M, k).
 
     Args:
         centres: (B, M, 3).
-        points: (B, N, 3).
+        points: (B, N, 3), N ≥ 1.
+        radius: > 0, input units.
+        k: ≥ 1.
 
     Returns:
-        (B, M, k) int64.
+        (B, M, k) int64 indices into ``points``, on the centres' device; no gradient.
+
+    Raises:
+        ValueError: shapes that do not fit, k < 1, radius ≤ 0.
     """
-    d = _sq_dists(centres, points)
-    k = min(k, points.shape[1])
-    dist, idx = d.topk(k, dim=-1, largest=False)
-    outside = dist > radius * radius
-    return torch.where(outside, idx[..., :1].expand_as(idx), idx)
+    _check_clouds("ball_query", centres, points, k)
+    if not radius > 0:
+        raise ValueError(f"ball_query: radius must be > 0, got {radius!r}")
+    n = points.shape[1]
+    if not _use_tree(centres, points):
+        return _ball_dense(centres, points, radius, k)
+    c = centres.detach().double().numpy()
+    p = points.detach().double().numpy()
+    idx, _ = _knn_tree(c, p, k, bound=radius)
+    empty = idx[..., 0] == n
+    if empty.any():  # no point in the ball: slot 0 is the nearest point, wherever it is
+        bi, mi = empty.nonzero()
+        idx[bi, mi, 0] = _knn_tree(c[bi, mi][:, None], p[bi], 1)[0][:, 0, 0]
+    idx = torch.from_numpy(idx)
+    return torch.where(idx == n, idx[..., :1], idx)
+
+
+def _ball_dense(centres: torch.Tensor, points: torch.Tensor, radius: float, k: int
+                ) -> torch.Tensor:
+    kf = min(k, points.shape[1])
+    idx, key = _knn_dense(centres, points, kf)
+    idx = torch.where(key > radius * radius, idx[..., :1], idx)
+    if kf < k:
+        idx = torch.cat([idx, idx[..., :1].expand(-1, -1, k - kf)], dim=-1)
+    return idx
+
+
+def ball_query_naive(centres: torch.Tensor, points: torch.Tensor, radius: float, k: int
+                     ) -> torch.Tensor:
+    """Dense reference of :func:`ball_query` (B·M·N float64 keys); tests only."""
+    _check_clouds("ball_query_naive", centres, points, k)
+    return _ball_dense(centres, points, radius, k)
 
 
 def group(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

@@ -4,32 +4,76 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
-from kittishape.ops.knn import nn_sq_dist
+from kittishape.ops.knn import _check_clouds, _gathered_sq_dist, _knn, nn_sq_dist_naive
 
 
 def chamfer_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Bidirectional Chamfer distance, mean of squared nearest-neighbour distances each way.
 
+    Nearest neighbours come from :mod:`kittishape.ops.knn` (exact; k-d trees on the CPU for
+    clouds above 2¹⁶ point pairs, the dense pass below that and on other devices), found without
+    gradient; the distances are then taken from the gathered points, so the result is
+    differentiable with respect to both clouds (each point's gradient goes to its nearest
+    neighbour, the smaller index on ties).
+
     Args:
         a: (B, N, 3) or (N, 3).
-        b: (B, M, 3) or (M, 3).
+        b: (B, M, 3) or (M, 3), same number of dimensions as ``a``.
 
     Returns:
-        (B,) (or a scalar for unbatched input), in squared input units. Multiply by 1e4 for the
-        paper's ×10⁴ figures.
+        (B,) (or a scalar for unbatched input), in squared input units, ``a``'s dtype (float32
+        for half inputs). Multiply by 1e4 for the paper's ×10⁴ figures.
+
+    Raises:
+        ValueError: shapes that do not fit or an empty cloud.
     """
-    unbatched = a.dim() == 2
-    if unbatched:
-        a, b = a[None], b[None]
-    d_ab = nn_sq_dist(a, b).mean(dim=1)
-    d_ba = nn_sq_dist(b, a).mean(dim=1)
-    out = d_ab + d_ba
+    a, b, unbatched = _batched("chamfer_distance", a, b)
+    d_ab = _gathered_sq_dist(a, b, _knn(a, b, 1)[..., 0]).mean(dim=1)
+    d_ba = _gathered_sq_dist(b, a, _knn(b, a, 1)[..., 0]).mean(dim=1)
+    out = d_ab + d_ba.to(d_ab.dtype)
     return out[0] if unbatched else out
 
 
+def chamfer_distance_naive(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Dense reference of :func:`chamfer_distance` (B·N·M distances); tests only."""
+    a, b, unbatched = _batched("chamfer_distance_naive", a, b)
+    out = nn_sq_dist_naive(a, b).mean(dim=1) + nn_sq_dist_naive(b, a).mean(dim=1)
+    return out[0] if unbatched else out
+
+
+def _batched(op: str, a: torch.Tensor, b: torch.Tensor
+             ) -> tuple[torch.Tensor, torch.Tensor, bool]:
+    if isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor) and a.dim() != b.dim():
+        raise ValueError(f"{op}: a {tuple(a.shape)} and b {tuple(b.shape)} must both be "
+                         "(N, 3) or both (B, N, 3)")
+    unbatched = isinstance(a, torch.Tensor) and a.dim() == 2
+    if unbatched:
+        a, b = a[None], b[None]
+    _check_clouds(op, a, b)
+    return a, b, unbatched
+
+
 def chamfer_np(a: np.ndarray, b: np.ndarray) -> float:
-    """Chamfer distance of two (N, 3) / (M, 3) numpy clouds, computed in float64."""
-    ta = torch.as_tensor(np.asarray(a, np.float64))
-    tb = torch.as_tensor(np.asarray(b, np.float64))
-    return float(chamfer_distance(ta, tb))
+    """Chamfer distance of two (N, 3) / (M, 3) numpy clouds, in float64 (the results tables).
+
+    One k-d tree per cloud (scipy), then the squared distances of the nearest points; the same
+    value as :func:`chamfer_distance` on float64 tensors.
+
+    Raises:
+        ValueError: a cloud that is not (N, 3) with N ≥ 1.
+    """
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    for name, x in (("a", a), ("b", b)):
+        if x.ndim != 2 or x.shape[1] != 3 or len(x) == 0:
+            raise ValueError(f"chamfer_np: {name} must be (N, 3) with N ≥ 1, got {x.shape}")
+    workers = max(1, torch.get_num_threads())
+
+    def one_way(q: np.ndarray, r: np.ndarray) -> float:
+        _, i = cKDTree(r).query(q, 1, workers=workers)
+        d = r[i] - q
+        return float((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]).mean())
+
+    return one_way(a, b) + one_way(b, a)
