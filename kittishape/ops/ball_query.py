@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
-from kittishape.ops.knn import _check_clouds, _knn_dense, _knn_tree, _use_tree
+from kittishape.ops.knn import _check_clouds, _knn_dense, _knn_tree, _np64, _use_tree
 
 
 def ball_query(centres: torch.Tensor, points: torch.Tensor, radius: float, k: int
@@ -35,15 +36,9 @@ def ball_query(centres: torch.Tensor, points: torch.Tensor, radius: float, k: in
     n = points.shape[1]
     if not _use_tree(centres, points):
         return _ball_dense(centres, points, radius, k)
-    c = centres.detach().double().numpy()
-    p = points.detach().double().numpy()
-    idx, _ = _knn_tree(c, p, k, bound=radius)
-    empty = idx[..., 0] == n
-    if empty.any():  # no point in the ball: slot 0 is the nearest point, wherever it is
-        bi, mi = empty.nonzero()
-        idx[bi, mi, 0] = _knn_tree(c[bi, mi][:, None], p[bi], 1)[0][:, 0, 0]
-    idx = torch.from_numpy(idx)
-    return torch.where(idx == n, idx[..., :1], idx)
+    idx, _ = _knn_tree(_np64(centres), _np64(points), k, bound=radius)
+    # in NumPy: small torch ops go through the intra-op pool, which stalls on a busy machine
+    return torch.from_numpy(np.where(idx == n, idx[..., :1], idx))
 
 
 def _ball_dense(centres: torch.Tensor, points: torch.Tensor, radius: float, k: int

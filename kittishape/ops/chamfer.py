@@ -6,14 +6,14 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from kittishape.ops.knn import _check_clouds, _gathered_sq_dist, _knn, nn_sq_dist_naive
+from kittishape.ops.knn import _check_clouds, _gathered_sq_dist, _knn, _workers, nn_sq_dist_naive
 
 
 def chamfer_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Bidirectional Chamfer distance, mean of squared nearest-neighbour distances each way.
 
-    Nearest neighbours come from :mod:`kittishape.ops.knn` (exact; k-d trees on the CPU for
-    clouds above 2¹⁶ point pairs, the dense pass below that and on other devices), found without
+    Nearest neighbours come from :mod:`kittishape.ops.knn` (exact; k-d trees on the CPU above
+    B · N · M = 2¹³, the dense pass below that and on other devices), found without
     gradient; the distances are then taken from the gathered points, so the result is
     differentiable with respect to both clouds (each point's gradient goes to its nearest
     neighbour, the smaller index on ties).
@@ -69,7 +69,7 @@ def chamfer_np(a: np.ndarray, b: np.ndarray) -> float:
     for name, x in (("a", a), ("b", b)):
         if x.ndim != 2 or x.shape[1] != 3 or len(x) == 0:
             raise ValueError(f"chamfer_np: {name} must be (N, 3) with N ≥ 1, got {x.shape}")
-    workers = max(1, torch.get_num_threads())
+    workers = _workers()
 
     def one_way(q: np.ndarray, r: np.ndarray) -> float:
         _, i = cKDTree(r).query(q, 1, workers=workers)

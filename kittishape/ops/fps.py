@@ -48,8 +48,16 @@ def furthest_point_sample(points: torch.Tensor, k: int, start: int = 0) -> torch
     """
     _check_fps(points, k, start)
     if points.device.type != "cpu":
+        if not bool(torch.isfinite(points).all()):
+            raise ValueError("furthest_point_sample: points must be finite")
         return _fps_torch(points, k, start)
-    p = points.detach().float().numpy()
+    p = points.detach()
+    # cast by NumPy: a torch cast or reduction runs on the intra-op pool, whose barrier stalls
+    # for milliseconds on a busy machine (more than the whole kernel takes)
+    p = np.asarray((p if p.dtype in (torch.float32, torch.float64) else p.float()).numpy(),
+                   np.float32)
+    if not np.isfinite(p).all():  # NaN would make the argmax rules disagree
+        raise ValueError("furthest_point_sample: points must be finite")
     fn = _fps_c if _fps_native is not None else _fps_numpy
     return torch.from_numpy(fn(p, k, start))
 
@@ -66,8 +74,6 @@ def _check_fps(points: torch.Tensor, k: int, start: int) -> None:
         raise ValueError(f"furthest_point_sample: need 1 ≤ k ≤ N = {n}, got k = {k!r}")
     if not isinstance(start, int) or isinstance(start, bool) or not 0 <= start < n:
         raise ValueError(f"furthest_point_sample: need 0 ≤ start < N = {n}, got {start!r}")
-    if not bool(torch.isfinite(points).all()):  # NaN would make the argmax rules disagree
-        raise ValueError("furthest_point_sample: points must be finite")
 
 
 def _soa(points: np.ndarray) -> np.ndarray:
@@ -76,7 +82,8 @@ def _soa(points: np.ndarray) -> np.ndarray:
 
 
 def _fps_c(points: np.ndarray, k: int, start: int) -> np.ndarray:
-    """(B, N, 3) float32 → (B, k) int64 with the C kernel (the GIL is released)."""
+    """(B, N, 3) float32 → (B, k) int64 with the C kernel, one cloud after the other (splitting
+    the batch over two threads was slower on the shared 2-core machine)."""
     p = _soa(points)
     b, _, n = p.shape
     idx = np.empty((b, k), np.int64)
