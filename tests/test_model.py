@@ -1,4 +1,4 @@
-"""The network and its ops / losses, with the tiny config."""
+"""The network, with the tiny config (ops: tests/test_ops.py, losses: tests/test_loss.py)."""
 
 from __future__ import annotations
 
@@ -7,12 +7,11 @@ import pytest
 import torch
 
 from kittishape.datasets.simcars import draw_disturbance
-from kittishape.loss import chamfer_distance, emd_corresponding, laplacian_loss, translation_huber
+from kittishape.loss import emd_corresponding
 from kittishape.model.config import PRESETS
 from kittishape.model.io import load_weights, save_weights
 from kittishape.model.network import TemporalCompletionNet, TrackState
 from kittishape.model.tnet import AlignTNet
-from kittishape.ops import ball_query, furthest_point_sample, knn_indices, rotation_6d_to_matrix
 
 TINY = PRESETS["tiny"]
 
@@ -41,13 +40,6 @@ def test_shapes_of_every_part(net):
     d = torch.cdist(out.p_in[:, : TINY.n_control], out.enc.aligned[0],
                     compute_mode="donot_use_mm_for_euclid_dist").min(-1).values
     assert d.max() < 1e-5
-
-
-def test_6d_rotation_is_orthonormal_with_det_one():
-    r = rotation_6d_to_matrix(torch.randn(1000, 6, dtype=torch.float64))
-    eye = torch.eye(3, dtype=torch.float64).expand(1000, 3, 3)
-    torch.testing.assert_close(r @ r.transpose(1, 2), eye, atol=1e-12, rtol=0)
-    torch.testing.assert_close(torch.linalg.det(r), torch.ones(1000, dtype=torch.float64))
 
 
 def test_align_tnet_recovers_a_known_rotation():
@@ -135,48 +127,3 @@ def test_bad_weights_are_user_errors(tmp_path):
     save_file({"x": torch.zeros(2)}, str(other), metadata={"format": "something"})
     with pytest.raises(UserError, match="not a kittishape"):
         load_weights(other)
-
-
-def test_fps_is_prefix_consistent_and_spreads_points():
-    torch.manual_seed(0)
-    x = torch.rand(2, 300, 3)
-    x[:, 150:] = x[:, :150]  # duplicates, as lifting to N makes
-    order = furthest_point_sample(x, 120)
-    assert torch.equal(furthest_point_sample(x, 40), order[:, :40])
-    sub = torch.gather(x, 1, order[..., None].expand(-1, -1, 3))
-    assert torch.equal(torch.gather(order, 1, furthest_point_sample(sub, 30)), order[:, :30])
-    # no duplicate is picked while distinct points remain
-    assert all(len(torch.unique(sub[b], dim=0)) == 120 for b in range(2))
-    rot = torch.as_tensor(draw_disturbance(np.random.default_rng(0), 1)[0], dtype=torch.float32)
-    assert torch.equal(furthest_point_sample(x @ rot.transpose(1, 2) + 0.3, 120), order)
-
-
-def test_ball_query_and_knn():
-    torch.manual_seed(0)
-    p = torch.rand(1, 200, 3)
-    c = p[:, :10]
-    idx = ball_query(c, p, 0.2, 8)
-    d = (torch.gather(p, 1, idx.reshape(1, -1, 1).expand(-1, -1, 3)).reshape(1, 10, 8, 3)
-         - c[:, :, None]).norm(dim=-1)
-    assert (d <= 0.2 + 1e-6).all()
-    knn = knn_indices(p, p, 5)
-    brute = torch.cdist(p, p, compute_mode="donot_use_mm_for_euclid_dist").topk(
-        5, largest=False).indices
-    assert torch.equal(knn, brute)
-
-
-def test_losses():
-    torch.manual_seed(0)
-    a = torch.rand(2, 100, 3)
-    assert torch.allclose(chamfer_distance(a, a), torch.zeros(2), atol=1e-6)  # fp32 rounding
-    assert float(chamfer_distance(a[0].double(), a[0].double())) < 1e-14
-    b = a + torch.tensor([0.1, 0, 0])
-    assert torch.allclose(emd_corresponding(a, b), torch.full((2,), 0.1))
-    # CD of a 0.1 shift is at most 2 · 0.01 and positive
-    cd = chamfer_distance(a, b)
-    assert (cd > 0).all() and (cd <= 0.02 + 1e-6).all()
-    h = translation_huber(torch.zeros(1, 3), torch.tensor([[3.0, 4.0, 0.0]]), delta=2.0)
-    assert float(h) == pytest.approx(2.0 * (5.0 - 1.0))  # linear part of Huber past δ
-    nbr = knn_indices(a, a, 6)[..., 1:]
-    assert torch.allclose(laplacian_loss(a + 0.3, a, nbr), torch.zeros(2), atol=1e-10)
-    assert (laplacian_loss(a + 0.01 * torch.randn_like(a), a, nbr) > 0).all()

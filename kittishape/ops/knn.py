@@ -72,6 +72,8 @@ def _knn_dense(query: torch.Tensor, ref: torch.Tensor, k: int) -> tuple[torch.Te
     """Reference: (B, N, k) indices and (B, N, k) float64 keys by the tie rule, k ≤ M, on the
     tensors' device. A stable sort of the keys keeps equal keys in index order."""
     key = _sq_dists_exact(query, ref)
+    if not bool(torch.isfinite(key).all()):
+        raise ValueError("neighbour search: points must be finite (got NaN or inf)")
     if k == 1:  # argmin returns the first minimum: the tie rule, without a sort
         idx = key.argmin(dim=-1, keepdim=True)
     else:

@@ -1,0 +1,334 @@
+"""The tensor ops against their brute-force twins: k-NN, ball query, nearest distance, Chamfer,
+FPS (C kernel, NumPy, torch), 6D rotations; tie rules, edge cases, gradients, argument checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import kittishape.ops.knn as knn_mod
+from kittishape.datasets.simcars import draw_disturbance
+from kittishape.ops import (
+    ball_query,
+    chamfer_distance,
+    furthest_point_sample,
+    knn_indices,
+    nn_sq_dist,
+    rotation_6d_to_matrix,
+)
+from kittishape.ops import fps as fps_mod
+from kittishape.ops.ball_query import ball_query_naive
+from kittishape.ops.chamfer import chamfer_distance_naive, chamfer_np
+from kittishape.ops.fps import _fps_c, _fps_numpy, _fps_torch
+from kittishape.ops.knn import knn_indices_naive, nn_sq_dist_naive
+
+CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+
+
+def car(b: int, n: int, seed: int, dtype=torch.float32) -> torch.Tensor:
+    """(b, n, 3) noisy points on three faces of a car-sized box (diagonal 1)."""
+    rng = np.random.default_rng(seed)
+    half = np.array([0.438, 0.175, 0.164])
+    p = rng.uniform(-1, 1, (b, n, 3)) * half
+    face = rng.integers(0, 3, (b, n))
+    for f, sign in ((0, 1), (1, -1), (2, 1)):
+        p[..., f][face == f] = sign * half[f]
+    return torch.as_tensor(p + 0.003 * rng.standard_normal(p.shape), dtype=dtype)
+
+
+def lifted(x: torch.Tensor, distinct: int, seed: int) -> torch.Tensor:
+    """Keep ``distinct`` points of each cloud and repeat them at random (frames.resample)."""
+    g = torch.Generator().manual_seed(seed)
+    rep = torch.randint(0, distinct, (x.shape[1] - distinct,), generator=g)
+    return torch.cat([x[:, :distinct], x[:, rep]], dim=1)
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)
+
+
+@pytest.fixture(params=["tree", "dense"])
+def path(request, monkeypatch):
+    """Run a test through the k-d tree path (also on small clouds) and the dense path."""
+    monkeypatch.setattr(knn_mod, "_DENSE_MAX", 0 if request.param == "tree" else 1 << 40)
+    return request.param
+
+
+CLOUDS = {  # name → (query, reference), small enough for the brute-force twins
+    "random": lambda: (torch.rand(2, 150, 3), torch.rand(2, 100, 3)),
+    "car": lambda: (car(2, 250, 1), car(2, 200, 2)),
+    "duplicates": lambda: (car(2, 200, 3), lifted(car(2, 150, 4), 40, 0)),
+    "five distinct": lambda: (car(2, 100, 5), lifted(car(2, 120, 6), 5, 1)),
+    "grid (exact ties)": lambda: (torch.rand(1, 150, 3).mul(6).round().div(6),
+                                  torch.stack(torch.meshgrid(*[torch.linspace(0, 1, 7)] * 3,
+                                                             indexing="ij"), -1).reshape(1, -1, 3)),
+}
+
+
+# ---------------------------------------------------------------- k-NN
+
+
+@pytest.mark.parametrize("name", CLOUDS)
+@pytest.mark.parametrize("k", [1, 2, 9, 16])
+def test_knn_equals_brute_force(path, name, k):
+    q, r = CLOUDS[name]()
+    assert torch.equal(knn_indices(q, r, k), knn_indices_naive(q, r, k))
+    assert torch.equal(knn_indices(r, r, k), knn_indices_naive(r, r, k))  # self-query
+
+
+def test_knn_at_the_network_shape():
+    """The refiner's graph: 2048 × 2048, k = 9, through the tree path (the default there)."""
+    p = torch.cat([car(1, 2048, 7), lifted(car(1, 2048, 8), 200, 2)])
+    assert knn_mod._use_tree(p, p)
+    assert torch.equal(knn_indices(p, p, 9), knn_indices_naive(p, p, 9))
+
+
+def test_knn_tie_rule_smaller_index_first(path):
+    # four points at distance 1 from the origin, and a copy of one of them
+    r = torch.tensor([[[0.0, 1, 0], [1, 0, 0], [0, 0, 1], [0, -1, 0], [1, 0, 0], [3, 3, 3]]])
+    q = torch.zeros(1, 1, 3)
+    assert knn_indices(q, r, 5).tolist() == [[[0, 1, 2, 3, 4]]]
+    # self-query with a duplicate of lower index: the copy comes first, then the point
+    assert knn_indices(r, r, 2)[0, 4].tolist() == [1, 4]
+    assert knn_indices(r, r, 2)[0, 1].tolist() == [1, 4]
+
+
+def test_knn_is_independent_of_the_batch(path):
+    x = torch.cat([car(3, 300, 9), lifted(car(2, 300, 10), 60, 3)])
+    full = knn_indices(x, x, 9)
+    for b in range(len(x)):
+        assert torch.equal(knn_indices(x[b:b + 1], x[b:b + 1], 9)[0], full[b])
+    assert torch.equal(knn_indices(x.flip(0), x.flip(0), 9), full.flip(0))
+    c = car(5, 200, 23)
+    balls = ball_query(c, x, 0.05, 8)
+    for b in range(len(x)):
+        assert torch.equal(ball_query(c[b:b + 1], x[b:b + 1], 0.05, 8)[0], balls[b])
+
+
+def test_knn_k_equals_m_and_dtypes(path):
+    q, r = car(2, 50, 11), car(2, 12, 12)
+    idx = knn_indices(q, r, 12)
+    assert idx.shape == (2, 50, 12) and idx.dtype == torch.int64
+    assert torch.equal(idx.sort(-1).values, torch.arange(12).expand(2, 50, 12))
+    assert torch.equal(knn_indices(q.double(), r.double(), 5), knn_indices(q, r, 5))
+    assert torch.equal(knn_indices(q.bfloat16(), r.bfloat16(), 5),
+                       knn_indices_naive(q.bfloat16(), r.bfloat16(), 5))
+
+
+# ---------------------------------------------------------------- ball query
+
+
+@pytest.mark.parametrize("name", CLOUDS)
+@pytest.mark.parametrize("radius", [1e-3, 0.05, 0.2, 2.0])
+def test_ball_query_equals_brute_force(path, name, radius):
+    c, p = CLOUDS[name]()
+    assert torch.equal(ball_query(c, p, radius, 8), ball_query_naive(c, p, radius, 8))
+
+
+def test_ball_query_semantics(path):
+    c, p = car(2, 300, 13), car(2, 200, 14)
+    idx = ball_query(c, p, 0.05, 8)
+    d = (torch.gather(p, 1, idx.reshape(2, -1, 1).expand(-1, -1, 3)).reshape(2, 300, 8, 3)
+         - c[:, :, None]).norm(dim=-1)
+    nearest = knn_indices(c, p, 1)[..., 0]
+    assert torch.equal(idx[..., 0], nearest)  # slot 0 is always the nearest point
+    inside = d <= 0.05 + 1e-6
+    # slots are either inside the ball or repeat the nearest point
+    assert (inside | (idx == idx[..., :1])).all()
+    empty = ~inside[..., 0]
+    assert empty.any() and (idx[empty] == nearest[empty][:, None]).all()
+
+
+def test_ball_query_fewer_points_than_k(path):
+    c, p = car(2, 40, 15), car(2, 5, 16)
+    idx = ball_query(c, p, 10.0, 8)  # every point inside: 5 of them, then the nearest again
+    assert idx.shape == (2, 40, 8)
+    assert torch.equal(idx[..., :5].sort(-1).values, torch.arange(5).expand(2, 40, 5))
+    assert (idx[..., 5:] == idx[..., :1]).all()
+    assert torch.equal(idx, ball_query_naive(c, p, 10.0, 8))
+
+
+# ---------------------------------------------------------------- nearest distance, Chamfer
+
+
+@pytest.mark.parametrize("name", CLOUDS)
+def test_nn_sq_dist_and_chamfer_equal_brute_force(path, name):
+    a, b = CLOUDS[name]()
+    torch.testing.assert_close(nn_sq_dist(a, b), nn_sq_dist_naive(a, b), rtol=1e-5, atol=1e-12)
+    torch.testing.assert_close(chamfer_distance(a, b), chamfer_distance_naive(a, b),
+                               rtol=1e-4, atol=0)
+    a64, b64 = a.double(), b.double()
+    for i in range(len(a)):
+        assert chamfer_np(a64[i].numpy(), b64[i].numpy()) == pytest.approx(
+            float(chamfer_distance_naive(a64[i], b64[i])), rel=1e-12)
+
+
+@pytest.mark.parametrize("n", [1792, 2048])
+def test_chamfer_at_the_training_shape(n):
+    a, b = car(2, n, 17), car(2, 2048, 18)
+    assert knn_mod._use_tree(a, b)
+    torch.testing.assert_close(chamfer_distance(a, b), chamfer_distance_naive(a, b),
+                               rtol=1e-4, atol=0)
+    assert chamfer_np(a[0].double().numpy(), b[0].double().numpy()) == pytest.approx(
+        float(chamfer_distance_naive(a[0].double(), b[0].double())), rel=1e-10)
+
+
+@pytest.mark.parametrize("name", ["random", "car", "duplicates"])
+def test_chamfer_and_nn_gradients_match_brute_force(path, name):
+    a, b = (x.double() for x in CLOUDS[name]())
+    grads = []
+    for fn in (chamfer_distance, chamfer_distance_naive):
+        ag, bg = a.clone().requires_grad_(True), b.clone().requires_grad_(True)
+        fn(ag, bg).sum().backward()
+        grads.append((ag.grad, bg.grad))
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-10, atol=1e-12)
+    for fn in (nn_sq_dist, nn_sq_dist_naive):
+        ag, bg = a.clone().requires_grad_(True), b.clone().requires_grad_(True)
+        (fn(ag, bg) * torch.arange(ag.shape[1], dtype=a.dtype)).sum().backward()
+        grads.append((ag.grad, bg.grad))
+    torch.testing.assert_close(grads[2], grads[3], rtol=1e-10, atol=1e-12)
+    assert grads[0][1].abs().sum() > 0  # the gradient reaches the reference cloud
+
+
+def test_chamfer_gradcheck(path):
+    a = torch.rand(1, 12, 3, dtype=torch.float64, requires_grad=True)
+    b = torch.rand(1, 9, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(chamfer_distance, (a, b))
+
+
+def test_chamfer_unbatched_and_identity():
+    a = car(2, 300, 19)
+    assert chamfer_distance(a[0], a[1]).shape == ()
+    assert float(chamfer_distance(a[0], a[1])) == pytest.approx(
+        float(chamfer_distance(a, a[[1, 0]])[0]))
+    assert torch.equal(chamfer_distance(a, a), torch.zeros(2))
+
+
+# ---------------------------------------------------------------- FPS
+
+
+def fps_clouds() -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(0)
+    rand = rng.random((3, 2048, 3)).astype(np.float32)
+    out = {"random": rand, "car": car(3, 2048, 20).numpy()}
+    for distinct in (1500, 700, 300, 1):  # lifted inputs; 300 < k: the order runs out
+        out[f"lifted {distinct}"] = lifted(torch.from_numpy(rand), distinct, distinct).numpy()
+    grid = np.stack(np.meshgrid(*[np.arange(10.0)] * 3, indexing="ij"), -1).reshape(1, -1, 3)
+    out["grid (exact ties)"] = grid.astype(np.float32)
+    return out
+
+
+FPS_CLOUDS = fps_clouds()
+
+
+def test_fps_kernel_is_built():
+    assert fps_mod._fps_native is not None, "the C kernel did not build (setup.py)"
+
+
+@pytest.mark.parametrize("name", FPS_CLOUDS)
+@pytest.mark.parametrize("start", [0, 5])
+def test_fps_kernel_equals_numpy(name, start):
+    p = FPS_CLOUDS[name]
+    k = min(1024, p.shape[1])
+    ref = _fps_numpy(p, k, start)
+    assert np.array_equal(_fps_c(p, k, start), ref)
+    assert torch.equal(furthest_point_sample(torch.from_numpy(p), k, start),
+                       torch.from_numpy(ref))
+
+
+@pytest.mark.parametrize("name", ["random", "lifted 300", "grid (exact ties)"])
+def test_fps_torch_equals_numpy(name):
+    p = FPS_CLOUDS[name][:, :600]
+    assert np.array_equal(_fps_torch(torch.from_numpy(p), 300, 2).numpy(),
+                          _fps_numpy(p, 300, 2))
+
+
+def test_fps_sizes_and_tie_rule():
+    rng = np.random.default_rng(1)
+    for n in (1, 2, 3, 4, 5, 7, 8, 9, 13):  # around the kernel's 4-wide blocks
+        p = rng.random((2, n, 3)).astype(np.float32)
+        for k in range(1, n + 1):
+            assert np.array_equal(_fps_c(p, k, n - 1), _fps_numpy(p, k, n - 1)), (n, k)
+    # copies: the first copy is taken; once the distinct points are used up, index 0 repeats
+    p = np.array([[[0, 0, 0], [1, 0, 0], [1, 0, 0], [0.5, 0, 0]]], np.float32)
+    assert _fps_c(p, 4, 0).tolist() == _fps_numpy(p, 4, 0).tolist() == [[0, 1, 3, 0]]
+    full = furthest_point_sample(torch.rand(2, 50, 3), 50)  # k = N: the whole FPS order
+    assert torch.equal(full.sort(-1).values, torch.arange(50).expand(2, 50))
+
+
+def test_fps_is_prefix_consistent_and_spreads_points():
+    torch.manual_seed(0)
+    x = torch.rand(2, 300, 3)
+    x[:, 150:] = x[:, :150]  # duplicates, as lifting to N makes
+    order = furthest_point_sample(x, 120)
+    assert torch.equal(furthest_point_sample(x, 40), order[:, :40])
+    sub = torch.gather(x, 1, order[..., None].expand(-1, -1, 3))
+    assert torch.equal(torch.gather(order, 1, furthest_point_sample(sub, 30)), order[:, :30])
+    # no duplicate is picked while distinct points remain
+    assert all(len(torch.unique(sub[b], dim=0)) == 120 for b in range(2))
+    rot = torch.as_tensor(draw_disturbance(np.random.default_rng(0), 1)[0], dtype=torch.float32)
+    assert torch.equal(furthest_point_sample(x @ rot.transpose(1, 2) + 0.3, 120), order)
+
+
+def test_fps_without_the_kernel_falls_back_to_numpy(monkeypatch):
+    p = torch.from_numpy(FPS_CLOUDS["lifted 700"])
+    want = furthest_point_sample(p, 512)
+    monkeypatch.setattr(fps_mod, "_fps_native", None)
+    assert torch.equal(furthest_point_sample(p, 512), want)
+
+
+# ---------------------------------------------------------------- CUDA (dense path, torch FPS)
+
+
+@CUDA
+def test_ops_on_cuda_match_the_cpu():
+    q, r = car(2, 2048, 21), lifted(car(2, 2048, 22), 300, 4)
+    dev = torch.device("cuda")
+    assert torch.equal(knn_indices(q.to(dev), r.to(dev), 9).cpu(), knn_indices(q, r, 9))
+    assert torch.equal(ball_query(q.to(dev), r.to(dev), 0.08, 8).cpu(), ball_query(q, r, 0.08, 8))
+    torch.testing.assert_close(chamfer_distance(q.to(dev), r.to(dev)).cpu(),
+                               chamfer_distance(q, r), rtol=1e-5, atol=0)
+    assert torch.equal(furthest_point_sample(r.to(dev), 1024).cpu(), furthest_point_sample(r, 1024))
+
+
+# ---------------------------------------------------------------- argument checks
+
+
+@pytest.mark.parametrize("call, match", [
+    (lambda: knn_indices(torch.rand(10, 3), torch.rand(10, 3), 2), r"query must be \(B, N, 3\)"),
+    (lambda: knn_indices(torch.rand(1, 10, 2), torch.rand(1, 10, 2), 2), r"\(B, N, 3\)"),
+    (lambda: knn_indices(torch.rand(2, 10, 3), torch.rand(3, 10, 3), 2), "batch sizes differ"),
+    (lambda: knn_indices(torch.rand(1, 10, 3), torch.rand(1, 4, 3), 5), r"k = 5 > 4"),
+    (lambda: knn_indices(torch.rand(1, 10, 3), torch.rand(1, 4, 3), 0), "k must be an int"),
+    (lambda: knn_indices(torch.rand(1, 10, 3), torch.rand(1, 0, 3), 1), "no points"),
+    (lambda: knn_indices(torch.ones(1, 4, 3, dtype=torch.long), torch.rand(1, 4, 3), 1),
+     "floating point"),
+    (lambda: knn_indices(torch.full((1, 300, 3), float("nan")), torch.rand(1, 300, 3), 1),
+     "finite"),
+    (lambda: ball_query(torch.rand(1, 10, 3), torch.rand(1, 10, 3), 0.0, 4), "radius"),
+    (lambda: ball_query(torch.rand(1, 10, 3), torch.rand(2, 10, 3), 0.1, 4), "batch sizes"),
+    (lambda: nn_sq_dist(torch.rand(1, 10, 3), torch.rand(1, 10)), r"ref must be \(B, N, 3\)"),
+    (lambda: chamfer_distance(torch.rand(10, 3), torch.rand(2, 10, 3)), "both be"),
+    (lambda: chamfer_distance(torch.rand(0, 3), torch.rand(4, 3)), "no points"),
+    (lambda: chamfer_np(np.zeros((0, 3)), np.zeros((4, 3))), r"\(N, 3\) with N ≥ 1"),
+    (lambda: furthest_point_sample(torch.rand(10, 3), 2), r"\(B, N, 3\)"),
+    (lambda: furthest_point_sample(torch.rand(1, 10, 3), 11), r"1 ≤ k ≤ N = 10"),
+    (lambda: furthest_point_sample(torch.rand(1, 10, 3), 0), "k = 0"),
+    (lambda: furthest_point_sample(torch.rand(1, 10, 3), 3, start=10), "start"),
+    (lambda: furthest_point_sample(torch.full((1, 10, 3), float("nan")), 3), "finite"),
+])
+def test_bad_arguments_raise_value_error(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
+# ---------------------------------------------------------------- 6D rotation
+
+
+def test_6d_rotation_is_orthonormal_with_det_one():
+    r = rotation_6d_to_matrix(torch.randn(1000, 6, dtype=torch.float64))
+    eye = torch.eye(3, dtype=torch.float64).expand(1000, 3, 3)
+    torch.testing.assert_close(r @ r.transpose(1, 2), eye, atol=1e-12, rtol=0)
+    torch.testing.assert_close(torch.linalg.det(r), torch.ones(1000, dtype=torch.float64))
