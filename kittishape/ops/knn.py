@@ -5,16 +5,17 @@ key ``(d², j)``, where ``d² = ((q_x − r_x)² + (q_y − r_y)²) + (q_z − r
 float64 from the given coordinates (in that order) and ``j`` is the index of r: equal distances go
 to the smaller index. A pair's key depends on the two points only, so indices do not depend on the
 batch size or on the rest of the batch. (The former dense path, ``|q|² − 2 q·r + |r|²`` as one
-fp32 matmul, did: its rounding, up to ~1e-8 on 1e-4-sized squared distances, came from the BLAS
-blocking, and it swapped near-equal neighbours.) Duplicated points (lifted inputs repeat points)
-are exact ties, so the copy with the smaller index comes first.
+fp32 matmul, did: its rounding, ~1e-8 absolute against squared neighbour distances of ~1e-3,
+depended on the BLAS blocking, and it swapped near-equal neighbours.) Duplicated points (lifted
+inputs repeat points) are exact ties, so the copy with the smaller index comes first.
 
 **Paths** (all give the same indices, by construction and by ``tests/test_ops.py``):
 
 - CPU, large clouds: scipy's ``cKDTree`` per cloud finds ``k + 4`` candidates (2 for k = 1;
   ``workers`` = the torch thread count); their keys are recomputed as above and sorted; a row
   whose candidate set could cut through a tie at the k-th key (heavy duplicates) is redone by
-  brute force.
+  brute force. For k = 1 the trees hold each distinct point once, standing for its first copy,
+  so lifted clouds cause no redos.
 - CPU, tiny batches (``B · N · M ≤ 2¹³``, e.g. one 64-point cloud, where building trees costs
   more than a dense pass; measured, see docs/design.md) and every other device (CUDA: no tree
   there): the dense reference ``_knn_dense``.
@@ -166,10 +167,8 @@ def _exact(qf: np.ndarray, bi: np.ndarray, r: np.ndarray, tree_d: np.ndarray, ca
     step = max(1, _CHUNK // (3 * m))
     for j in range(0, len(rows), step):
         sel = rows[j:j + step]
-        full = _keys_np(qf[sel, None], r[bi[sel]])  # (S, M)
-        order = np.argsort(full, axis=-1, kind="stable")[:, :kf]
-        out_i[sel, :kf] = order
-        out_k[sel, :kf] = np.take_along_axis(full, order, -1)
+        out_i[sel, :kf], out_k[sel, :kf] = _smallest_by_key(_keys_np(qf[sel, None], r[bi[sel]]),
+                                                            kf)
     if bound is not None:
         past = out_k > bound * bound
         out_i[past] = m
@@ -203,18 +202,37 @@ def _knn_tree(q: np.ndarray, r: np.ndarray, k: int, bound: float | None = None
 
 def _nearest_rows(qf: np.ndarray, bi: np.ndarray, r: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray]:
-    """(R, 3) queries of clouds bi (R,) → the nearest point of r (B, M, 3) by the tie rule."""
+    """(R, 3) queries of clouds bi (R,) → the nearest point of r (B, M, 3) by the tie rule
+    (trees of the distinct points, as for k = 1 in :func:`_knn_tree`)."""
     m = r.shape[1]
-    kk = min(2, m)
-    tree_d = np.full((len(qf), kk), np.inf)
-    cand = np.full((len(qf), kk), m, np.int64)
-    workers = _workers()
+    tree_d = np.full((len(qf), 2), np.inf)
+    cand = np.full((len(qf), 2), m, np.int64)
+    held = np.empty(len(qf), np.int64)
     for c in np.unique(bi):
         sel = np.nonzero(bi == c)[0]
-        dd, ii = cKDTree(r[c]).query(qf[sel], kk, workers=workers)
-        tree_d[sel], cand[sel] = dd.reshape(len(sel), kk), ii.reshape(len(sel), kk)
-    i, k = _exact(qf, bi, r, tree_d, cand, np.full(len(qf), m), 1, None)
+        first = _unique_first(r[c])
+        kq = min(2, len(first))
+        dd, ii = cKDTree(r[c][first]).query(qf[sel], kq, workers=_workers())
+        tree_d[sel, :kq] = dd.reshape(len(sel), kq)
+        cand[sel, :kq] = first[ii.reshape(len(sel), kq)]
+        held[sel] = len(first)
+    i, k = _exact(qf, bi, r, tree_d, cand, held, 1, None)
     return i[:, 0], k[:, 0]
+
+
+def _smallest_by_key(key: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(S, M) keys → the k smallest by (key, index) per row: (S, k) indices and keys.
+
+    A partition finds each row's k-th key; only the entries up to it (k, or more on ties) are
+    then sorted, instead of whole rows."""
+    kth = np.partition(key, k - 1, axis=1)[:, k - 1]
+    rows, cols = np.nonzero(key <= kth[:, None])  # row-major: columns ascend within a row
+    vals = key[rows, cols]
+    order = np.lexsort((cols, vals, rows))
+    rows, cols, vals = rows[order], cols[order], vals[order]
+    start = np.searchsorted(rows, np.arange(len(key)))
+    take = start[:, None] + np.arange(k)
+    return cols[take], vals[take]
 
 
 def _use_tree(query: torch.Tensor, ref: torch.Tensor) -> bool:
