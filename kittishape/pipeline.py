@@ -94,12 +94,15 @@ class PipelineConfig:
 
         ``weights`` is the SHA-256 of the weights file that ran (``temporal`` only: the
         content, so a moved file still matches and a changed ``$KITTISHAPE_WEIGHTS`` does not);
-        ``precision`` counts for ``temporal`` only.
+        ``precision`` and ``batch_size`` count for ``temporal`` only (batches run at a fixed
+        row count, so outputs are bit-exact for a given batch size whatever the batch-mates;
+        another batch size moves them by ~1e-7).
         """
         d = asdict(self)
-        for k in ("out", "batch_size"):  # do not change what a frame's output is
-            d.pop(k)
         temporal = self.method == "temporal"
+        d.pop("out")
+        if not temporal:  # the batch size changes the network's rounding, nothing else's
+            d.pop("batch_size")
         d["weights"] = weights_sha256 if temporal else None
         d["precision"] = self.precision if temporal else None
         d["frames"] = list(d["frames"]) if d["frames"] else None
@@ -133,7 +136,10 @@ def file_sha256(path: Path) -> str | None:
 def load_method(cfg: PipelineConfig) -> CompletionMethod:
     """Build the run's method (``temporal`` loads its weights)."""
     w, _ = resolve_weights(cfg)
-    return make_method(cfg.method, cfg.n_out, w, cfg.precision)
+    method = make_method(cfg.method, cfg.n_out, w, cfg.precision)
+    if hasattr(method, "pad_to"):  # the network: fixed-size batches, bit-exact outputs
+        method.pad_to = cfg.batch_size
+    return method
 
 
 @dataclass

@@ -128,6 +128,7 @@ def batch_for_step(ds: SimCarsDataset, step: int, batch_size: int, seed: int
 
 def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = False) -> Path:
     """Run (or resume) one stage; returns the path of the stage's weights file."""
+    torch.set_grad_enabled(True)  # a caller (evaluate, a test) may have switched it off
     torch.manual_seed(cfg.seed)
     run = Path(cfg.run)
     run.mkdir(parents=True, exist_ok=True)

@@ -412,19 +412,29 @@ def test_config_records_what_ran_and_guards_reruns(tiny_root, tmp_path, two_nets
     assert cfg["resolved"]["n_points"] == 1024
 
 
-@pytest.mark.xfail(strict=False, reason="batched k-NN / ball query / FPS in kittishape/ops/ "
-                   "round differently at batch 1 and 8 (dense matmul distances, ties); the "
-                   "exact, deterministic ops of branch speed-ops fix this")
-def test_batch_size_does_not_change_network_outputs(tiny_root, tmp_path, two_nets):
-    outs = []
-    for bs in (1, 8):
-        o = tmp_path / f"bs{bs}"
-        res = run("complete", "--seq", 3, "--root", tiny_root, "--tracks", "gt", "--out", o,
+def test_batch_size_and_batch_mates_leave_network_outputs_alone(tiny_root, tmp_path, two_nets):
+    """Batches run at a fixed row count: a tracklet's output is bit-exact whatever shares its
+    batch (here: alone, after its batch-mate finished, vs together); another batch size moves
+    outputs only by matmul rounding."""
+    def complete(out, bs):
+        res = run("complete", "--seq", 3, "--root", tiny_root, "--tracks", "gt", "--out", out,
                   "--weights", two_nets[0], "--batch-size", bs, "--frames", "0:2", "-q")
         assert res.exit_code == 0, res.output
-        outs.append({str(p.relative_to(o)): p.read_bytes() for p in sorted(o.rglob("*.ply"))})
-    assert outs[0].keys() == outs[1].keys() and len(outs[0]) == 8
-    assert outs[0] == outs[1]
+        return {str(p.relative_to(out)): p for p in sorted(out.rglob("*.ply"))}
+
+    together = complete(tmp_path / "bs8", 8)
+    assert len(together) == 12  # 2 tracks x 2 frames x 3 files
+    one = complete(tmp_path / "bs1", 1)
+    lab = tiny_root / "training" / "label_02" / "0003.txt"
+    lab.write_text("\n".join(ln for ln in lab.read_text().splitlines() if " 8 Car " not in ln))
+    alone = complete(tmp_path / "only7", 8)  # track 7 without its batch-mate
+    assert len(alone) == 6
+    for k, p in alone.items():
+        assert p.read_bytes() == together[k].read_bytes()
+    from kittishape.formats.ply import read_ply
+
+    for k, p in together.items():
+        np.testing.assert_allclose(read_ply(one[k]), read_ply(p), atol=1e-5)
 
 
 # ------------------------------------------------------------------------------- object types

@@ -31,6 +31,10 @@ class TemporalMethod(CompletionMethod):
         precision: ``fp32`` or ``bf16`` (weights and activations cast to bfloat16: AMX matmuls).
         refine / temporal: the ablations (no stage 2; no memory and window).
         align_iters: T-Net passes (>1: each T-Net re-aligns its own output; see the encoder).
+        pad_to: run every batch at this many rows (dummy rows discarded). Matrix products round
+            differently at different row counts, so without it a tracklet's output would depend
+            in its last bits on how many tracklets happen to share its batch (and a resumed run,
+            which skips finished tracklets, would not reproduce an uninterrupted one).
     """
 
     name = "temporal"
@@ -38,7 +42,7 @@ class TemporalMethod(CompletionMethod):
     def __init__(self, net: TemporalCompletionNet, info: dict | None = None,
                  precision: str = "fp32", device: str = "cpu", refine: bool = True,
                  temporal: bool = True, weights: Path | None = None,
-                 align_iters: int = 1) -> None:
+                 align_iters: int = 1, pad_to: int | None = None) -> None:
         self.precision, self.device = precision, torch.device(device)
         self.dtype = torch.bfloat16 if precision == "bf16" else torch.float32
         self.net = net.to(self.device, self.dtype).eval()
@@ -48,6 +52,7 @@ class TemporalMethod(CompletionMethod):
         self.weights = weights
         self.align_iters = align_iters
         self.net.encoder.align_iters = align_iters
+        self.pad_to = pad_to
 
     @classmethod
     def from_weights(cls, path: Path | None = None, precision: str = "fp32",
@@ -81,10 +86,15 @@ class TemporalMethod(CompletionMethod):
         ``box_input``; ignored by the others).
         """
         box = box.to(self.device) if box is not None and self.net.cfg.box_input else None
-        out = self.net.step(states, x.to(self.device, self.dtype), refine=self.refine,
-                            temporal=self.temporal, box=box)
+        b = len(states)
+        x = x.to(self.device, self.dtype)
+        if self.pad_to is not None and b < self.pad_to:
+            extra = self.pad_to - b
+            x = torch.cat([x, x[:1].expand(extra, -1, -1)])
+            box = None if box is None else torch.cat([box, box[:1].expand(extra, -1)])
+            states = [*states, *(TrackState() for _ in range(extra))]
+        out = self.net.step(states, x, refine=self.refine, temporal=self.temporal, box=box)
         pts = out.final.float().cpu().numpy()
         rot = out.rotation.double().cpu().numpy()
         tr = out.translation.double().cpu().numpy()
-        return [Completion(points=pts[b], rotation=rot[b], translation=tr[b])
-                for b in range(len(states))]
+        return [Completion(points=pts[i], rotation=rot[i], translation=tr[i]) for i in range(b)]

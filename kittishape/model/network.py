@@ -111,11 +111,13 @@ class TemporalCompletionNet(nn.Module):
         b, n = partial.shape[0], self.cfg.n_fe
         w = self.cfg.window - 1
         hidden = past = valid = None
-        if temporal and any(s.hidden is not None for s in states):
+        # one code path whatever the batch-mates' ages (zeros for a fresh memory, invalid window
+        # slots), so a tracklet's output never depends on which tracklets share its batch
+        if temporal:
             zeros = torch.zeros(self.cfg.gru_layers, self.cfg.code_dim)
             hidden = torch.stack([s.hidden if s.hidden is not None else zeros for s in states],
                                  dim=1).to(dev)
-        if temporal and w > 0 and any(s.window for s in states):
+        if temporal and w > 0:
             past = torch.zeros(b, w, n, 3, device=dev)
             valid = torch.zeros(b, w, dtype=torch.bool, device=dev)
             for i, s in enumerate(states):
