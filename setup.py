@@ -1,15 +1,22 @@
-"""Builds the furthest-point-sampling kernel; all other metadata is in pyproject.toml.
+"""Builds the native kernels; all other metadata is in pyproject.toml.
 
-The kernel is optional: without a C compiler the install still succeeds and
-``kittishape.ops.fps`` falls back to its NumPy loop (same indices, slower).
+The kernels are optional: without a C compiler the install still succeeds and the ops fall back
+(``kittishape.ops.fps`` to its NumPy loop, ``kittishape.ops.knn`` to scipy's cKDTree,
+``kittishape.model.fused`` to plain torch): same indices, outputs within rounding, slower.
 """
 
 import sys
 
 from setuptools import Extension, setup
 
-# no -ffast-math and no contraction into FMA: the kernel must round exactly as NumPy does
+# no -ffast-math and no contraction into FMA: the kernels must round as their references do
 flags = ["/O2", "/fp:precise"] if sys.platform == "win32" else ["-O3", "-ffp-contract=off"]
+link = [] if sys.platform == "win32" else ["-pthread"]
 
-setup(ext_modules=[Extension("kittishape.ops._fps_native", ["kittishape/ops/_fps_native.c"],
-                             extra_compile_args=flags, optional=True)])
+
+setup(ext_modules=[
+    Extension("kittishape.ops._fps_native", ["kittishape/ops/_fps_native.c"],
+              extra_compile_args=flags, optional=True),
+    Extension("kittishape.ops._nn_native", ["kittishape/ops/_nn_native.c"],
+              extra_compile_args=flags + link, extra_link_args=link, optional=True),
+])

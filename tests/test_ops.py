@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import kittishape.ops.knn as knn_mod
+import kittishape.ops.nn_np as nn_np
 from kittishape.datasets.simcars import draw_disturbance
 from kittishape.ops import (
     ball_query,
@@ -49,10 +50,14 @@ def _seed():
     torch.manual_seed(0)
 
 
-@pytest.fixture(params=["tree", "dense"])
+@pytest.fixture(params=["native", "tree", "dense"])
 def path(request, monkeypatch):
-    """Run a test through the k-d tree path (also on small clouds) and the dense path."""
-    monkeypatch.setattr(knn_mod, "_DENSE_MAX", 0 if request.param == "tree" else 1 << 40)
+    """Run a test through the C grid kernel, the k-d tree path (also on small clouds) and the
+    dense path."""
+    if request.param == "native" and nn_np._nn_native is None:
+        pytest.skip("the neighbour kernel is not built")
+    monkeypatch.setattr(nn_np, "_NATIVE", request.param == "native")
+    monkeypatch.setattr(knn_mod, "_DENSE_MAX", 1 << 40 if request.param == "dense" else 0)
     return request.param
 
 
@@ -204,6 +209,71 @@ def test_chamfer_unbatched_and_identity():
     assert float(chamfer_distance(a[0], a[1])) == pytest.approx(
         float(chamfer_distance(a, a[[1, 0]])[0]))
     assert torch.equal(chamfer_distance(a, a), torch.zeros(2))
+
+
+# ---------------------------------------------------------------- the C grid kernel
+
+
+def test_neighbour_kernel_is_built():
+    assert nn_np._nn_native is not None, "the neighbour kernel did not build (setup.py)"
+
+
+def awkward_clouds(seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(query, reference) float64 pairs that stress a grid: flat, a line, one point, all equal,
+    queries far outside, metre-scale and 1e4-scale coordinates, clustered, exact ties."""
+    rng = np.random.default_rng(seed)
+    flat = rng.random((1, 300, 3))
+    flat[..., 2] = 0.25
+    line = np.zeros((1, 200, 3))
+    line[..., 0] = rng.random(200)
+    cluster = np.concatenate([rng.normal(0, 1e-4, (1, 250, 3)), rng.random((1, 50, 3)) * 10], 1)
+    grid = np.stack(np.meshgrid(*[np.arange(6.0)] * 3, indexing="ij"), -1).reshape(1, -1, 3)
+    far = rng.random((1, 100, 3)) * 100 - 50
+    return [
+        (rng.random((1, 200, 3)), flat), (flat, flat), (line, line), (far, line),
+        (rng.random((1, 50, 3)), rng.random((1, 1, 3))),
+        (rng.random((1, 50, 3)), np.full((1, 40, 3), 0.5)),
+        (far, rng.random((1, 300, 3))), (cluster, cluster),
+        (rng.random((1, 200, 3)) * 80 - 40, rng.random((1, 400, 3)) * 80 - 40),
+        (rng.random((1, 100, 3)) * 1e4, rng.random((1, 300, 3)) * 1e4 + 0.5),
+        (np.round(rng.random((1, 150, 3)) * 5), grid), (grid, grid),
+    ]
+
+
+@pytest.mark.skipif(nn_np._nn_native is None, reason="the neighbour kernel is not built")
+@pytest.mark.parametrize("seed", [0, 1])
+def test_neighbour_kernel_on_awkward_clouds(seed, monkeypatch):
+    """The grid prunes only: on clouds that make cell sizes or bounds awkward it still gives the
+    brute-force indices and keys, for k-NN, bounded k-NN and ball queries."""
+    for q, r in awkward_clouds(seed):
+        qt, rt = torch.from_numpy(q), torch.from_numpy(r)
+        m = r.shape[1]
+        for k in sorted({1, 3, 9, min(16, m)}):
+            if k > m:
+                continue
+            idx, key = nn_np.knn_np(q, r, k)
+            want_i, want_k = knn_mod._knn_dense(qt, rt, k)
+            assert np.array_equal(idx, want_i.numpy()) and np.array_equal(key, want_k.numpy())
+        scale = float(np.ptp(r)) or 1.0
+        for radius in (1e-3 * scale, 0.1 * scale, 0.7 * scale):
+            got = nn_np.knn_np(q, r, 8, bound=radius, ball=True)[0]
+            assert np.array_equal(got, ball_query_naive(qt, rt, radius, 8).numpy())
+            idx, key = nn_np.knn_np(q, r, 8, bound=radius)
+            monkeypatch.setattr(nn_np, "_NATIVE", False)
+            t_idx, t_key = nn_np.knn_np(q, r, 8, bound=radius)
+            monkeypatch.setattr(nn_np, "_NATIVE", True)
+            assert np.array_equal(idx, t_idx) and np.array_equal(key, t_key)
+
+
+@pytest.mark.skipif(nn_np._nn_native is None, reason="the neighbour kernel is not built")
+def test_neighbour_kernel_threads_change_nothing():
+    x = torch.cat([car(5, 700, 30), lifted(car(3, 700, 31), 90, 4)]).double().numpy()
+    one = nn_np.knn_np(x, x, 9, workers=1)
+    for w in (2, 3, 8, 64, 100):
+        got = nn_np.knn_np(x, x, 9, workers=w)
+        assert np.array_equal(got[0], one[0]) and np.array_equal(got[1], one[1])
+    assert np.array_equal(nn_np.knn_np(x, x[:, ::-1], 8, bound=0.05, ball=True, workers=3)[0],
+                          nn_np.knn_np(x, x[:, ::-1], 8, bound=0.05, ball=True)[0])
 
 
 # ---------------------------------------------------------------- FPS

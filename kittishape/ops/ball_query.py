@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
-from kittishape.ops.knn import _check_clouds, _knn_dense, _knn_tree, _np64, _use_tree
+from kittishape.ops.knn import _check_clouds, _knn_dense, _np64, _use_tree, _workers
+from kittishape.ops.nn_np import knn_np
 
 
 def ball_query(centres: torch.Tensor, points: torch.Tensor, radius: float, k: int
@@ -33,12 +33,13 @@ def ball_query(centres: torch.Tensor, points: torch.Tensor, radius: float, k: in
     _check_clouds("ball_query", centres, points, k)
     if not radius > 0:
         raise ValueError(f"ball_query: radius must be > 0, got {radius!r}")
-    n = points.shape[1]
     if not _use_tree(centres, points):
         return _ball_dense(centres, points, radius, k)
-    idx, _ = _knn_tree(_np64(centres), _np64(points), k, bound=radius)
-    # in NumPy: small torch ops go through the intra-op pool, which stalls on a busy machine
-    return torch.from_numpy(np.where(idx == n, idx[..., :1], idx))
+    # on the host (C kernel or cKDTree): small torch ops go through the intra-op pool, which
+    # stalls on a busy machine
+    idx, _ = knn_np(_np64(centres), _np64(points), k, bound=radius, ball=True,
+                    workers=_workers())
+    return torch.from_numpy(idx)
 
 
 def _ball_dense(centres: torch.Tensor, points: torch.Tensor, radius: float, k: int

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import numpy as np
 import torch
-from scipy.spatial import cKDTree
 
-from kittishape.ops.knn import _check_clouds, _gathered_sq_dist, _knn, _workers, nn_sq_dist_naive
+from kittishape.ops.knn import _check_clouds, _gathered_sq_dist, _knn, nn_sq_dist_naive
+from kittishape.ops.nn_np import chamfer_np
+
+__all__ = ["chamfer_distance", "chamfer_distance_naive", "chamfer_np"]
 
 
 def chamfer_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -53,27 +54,3 @@ def _batched(op: str, a: torch.Tensor, b: torch.Tensor
         a, b = a[None], b[None]
     _check_clouds(op, a, b)
     return a, b, unbatched
-
-
-def chamfer_np(a: np.ndarray, b: np.ndarray) -> float:
-    """Chamfer distance of two (N, 3) / (M, 3) numpy clouds, in float64 (the results tables).
-
-    One k-d tree per cloud (scipy), then the squared distances of the nearest points; the same
-    value as :func:`chamfer_distance` on float64 tensors.
-
-    Raises:
-        ValueError: a cloud that is not (N, 3) with N ≥ 1.
-    """
-    a = np.asarray(a, np.float64)
-    b = np.asarray(b, np.float64)
-    for name, x in (("a", a), ("b", b)):
-        if x.ndim != 2 or x.shape[1] != 3 or len(x) == 0:
-            raise ValueError(f"chamfer_np: {name} must be (N, 3) with N ≥ 1, got {x.shape}")
-    workers = _workers()
-
-    def one_way(q: np.ndarray, r: np.ndarray) -> float:
-        _, i = cKDTree(r).query(q, 1, workers=workers)
-        d = r[i] - q
-        return float((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]).mean())
-
-    return one_way(a, b) + one_way(b, a)

@@ -1,0 +1,385 @@
+/* Exact k-nearest-neighbour search on a uniform grid, the kernel behind kittishape.ops.knn
+ * (built by setup.py; optional: without it the ops use scipy's cKDTree).
+ *
+ * The tie rule of kittishape.ops.knn, exactly: neighbours are ordered by the key (d2, j) with
+ * d2 = ((rx - qx)^2 + (ry - qy)^2) + (rz - qz)^2 in double precision (in that order; built with
+ * -ffp-contract=off, so no FMA changes the rounding) and j the reference index; equal keys go to
+ * the smaller index. The grid only decides which points are looked at: the search visits rings of
+ * cells around the query's cell until no point outside the rings can precede (or tie) the k-th
+ * key, with a safety margin far above the rounding of the cell assignment, so the result is the
+ * brute-force one whatever the cell size.
+ *
+ * knn(q, r, b, n, m, k, bound2, ball, threads, out_idx, out_key):
+ *   q (b, n, 3) and r (b, m, 3) C-contiguous float64 buffers; out_idx (b, n, k) int64 and
+ *   out_key (b, n, k) float64 writable buffers.
+ *   bound2 < 0: the k nearest (k <= m; the caller checks).
+ *   bound2 >= 0: only points with d2 <= bound2 count; unfilled slots hold index m, key inf.
+ *     ball != 0 as well (PointNet++'s ball query): unfilled slots repeat slot 0, and a query with
+ *     no point inside gets the nearest point overall in every slot.
+ *   threads > 1 splits the clouds of the batch over that many threads. The GIL is released.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <pthread.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#define MAX_DIM 256 /* cells per axis */
+
+typedef struct {
+    double lo[3], h, inv_h, scale;
+    int64_t dim[3];
+    int64_t *start; /* (cells + 1) first sorted point of each cell */
+    double *pts;    /* (3, m) x, y, z rows of the points sorted by cell (in a cell by index) */
+    int64_t m;
+    int64_t *ids;   /* (m,) their indices */
+} Grid;
+
+static inline int64_t cell_of(const Grid *g, int a, double v)
+{
+    double c = floor((v - g->lo[a]) * g->inv_h);
+    if (!(c >= 0)) return 0; /* also NaN */
+    if (c >= (double)g->dim[a]) return g->dim[a] - 1;
+    return (int64_t)c;
+}
+
+/* Cell size: about `per_cell` points per occupied cell if the cloud is a surface (car crops
+ * are), at least `min_h` (the ball radius), the cell counts capped. */
+static int grid_build(Grid *g, const double *r, int64_t m, double min_h)
+{
+    double lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
+    for (int64_t i = 0; i < m; i++)
+        for (int a = 0; a < 3; a++) {
+            const double v = r[3 * i + a];
+            if (v < lo[a]) lo[a] = v;
+            if (v > hi[a]) hi[a] = v;
+        }
+    double ext[3], emax = 0;
+    for (int a = 0; a < 3; a++) {
+        ext[a] = hi[a] - lo[a];
+        if (ext[a] > emax) emax = ext[a];
+    }
+    const double area = 2 * (ext[0] * ext[1] + ext[1] * ext[2] + ext[2] * ext[0]);
+    double h = area > 0 ? sqrt(4.0 * area / (double)m) : emax / (double)(m > 1 ? m : 1);
+    if (h < min_h) h = min_h;
+    if (!(h > 0)) h = 1.0; /* a single point (or all equal) */
+    for (;;) {
+        double cells = 1;
+        for (int a = 0; a < 3; a++) {
+            double d = floor(ext[a] / h) + 1;
+            if (d > MAX_DIM) d = MAX_DIM + 1;
+            cells *= d;
+        }
+        int over = 0;
+        for (int a = 0; a < 3; a++) over |= floor(ext[a] / h) + 1 > MAX_DIM;
+        if (!over && cells <= 4.0 * (double)m + 64) break;
+        h *= 1.25;
+    }
+    g->m = m;
+    g->h = h;
+    g->inv_h = 1.0 / h;
+    g->scale = 0;
+    for (int a = 0; a < 3; a++) {
+        if (fabs(lo[a]) > g->scale) g->scale = fabs(lo[a]);
+        if (fabs(hi[a]) > g->scale) g->scale = fabs(hi[a]);
+    }
+    int64_t cells = 1;
+    for (int a = 0; a < 3; a++) {
+        g->lo[a] = lo[a];
+        g->dim[a] = (int64_t)floor(ext[a] / h) + 1;
+        cells *= g->dim[a];
+    }
+    g->start = (int64_t *)calloc((size_t)cells + 1, sizeof(int64_t));
+    g->pts = (double *)malloc((size_t)(m > 0 ? m : 1) * 3 * sizeof(double));
+    g->ids = (int64_t *)malloc((size_t)(m > 0 ? m : 1) * sizeof(int64_t));
+    int64_t *cell = (int64_t *)malloc((size_t)(m > 0 ? m : 1) * sizeof(int64_t));
+    if (!g->start || !g->pts || !g->ids || !cell) {
+        free(g->start); free(g->pts); free(g->ids); free(cell);
+        g->start = NULL; g->pts = NULL; g->ids = NULL;
+        return -1;
+    }
+    for (int64_t i = 0; i < m; i++) {
+        const double *p = r + 3 * i;
+        const int64_t c = (cell_of(g, 0, p[0]) * g->dim[1] + cell_of(g, 1, p[1])) * g->dim[2]
+                          + cell_of(g, 2, p[2]);
+        cell[i] = c;
+        g->start[c + 1]++;
+    }
+    for (int64_t c = 0; c < cells; c++) g->start[c + 1] += g->start[c];
+    int64_t *fill = (int64_t *)malloc((size_t)cells * sizeof(int64_t));
+    if (!fill) {
+        free(g->start); free(g->pts); free(g->ids); free(cell);
+        g->start = NULL; g->pts = NULL; g->ids = NULL;
+        return -1;
+    }
+    memcpy(fill, g->start, (size_t)cells * sizeof(int64_t));
+    for (int64_t i = 0; i < m; i++) { /* counting sort: stable, so indices ascend in a cell */
+        const int64_t s = fill[cell[i]]++;
+        g->pts[s] = r[3 * i];
+        g->pts[m + s] = r[3 * i + 1];
+        g->pts[2 * m + s] = r[3 * i + 2];
+        g->ids[s] = i;
+    }
+    free(fill);
+    free(cell);
+    return 0;
+}
+
+static void grid_free(Grid *g)
+{
+    free(g->start); free(g->pts); free(g->ids);
+}
+
+/* Insert (key, id) into the sorted top list of capacity k holding *cnt entries. */
+static inline void top_insert(double *tk, int64_t *ti, int64_t *cnt, int64_t k, double key,
+                              int64_t id)
+{
+    int64_t c = *cnt;
+    if (c == k) {
+        if (key > tk[k - 1] || (key == tk[k - 1] && id > ti[k - 1])) return;
+        c = k - 1;
+    }
+    int64_t j = c;
+    while (j > 0 && (tk[j - 1] > key || (tk[j - 1] == key && ti[j - 1] > id))) {
+        tk[j] = tk[j - 1];
+        ti[j] = ti[j - 1];
+        j--;
+    }
+    tk[j] = key;
+    ti[j] = id;
+    *cnt = c + 1;
+}
+
+/* Offer the sorted points s0..e-1 to the top list: keys in blocks (a loop the compiler
+ * vectorises), then the few that beat the current k-th key or the bound. */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+__attribute__((target_clones("avx2", "default")))
+#endif
+static void scan(const Grid *g, const double *q, int64_t s0, int64_t e, int64_t k,
+                 double bound2, double *tk, int64_t *ti, int64_t *cnt)
+{
+    const double *xs = g->pts, *ys = g->pts + g->m, *zs = g->pts + 2 * g->m;
+    const double qx = q[0], qy = q[1], qz = q[2];
+    double d[64];
+    for (int64_t b0 = s0; b0 < e; b0 += 64) {
+        const int64_t nb = e - b0 < 64 ? e - b0 : 64;
+        for (int64_t t = 0; t < nb; t++) {
+            const double dx = xs[b0 + t] - qx, dy = ys[b0 + t] - qy, dz = zs[b0 + t] - qz;
+            double v = dx * dx + dy * dy;
+            d[t] = v + dz * dz;
+        }
+        double thr = *cnt == k && tk[k - 1] < bound2 ? tk[k - 1] : bound2;
+        for (int64_t t = 0; t < nb; t++) {
+            if (d[t] <= thr) {
+                top_insert(tk, ti, cnt, k, d[t], g->ids[b0 + t]);
+                thr = *cnt == k && tk[k - 1] < bound2 ? tk[k - 1] : bound2;
+            }
+        }
+    }
+}
+
+/* The k nearest of q (by the tie rule) with key <= bound2 (bound2 = inf: no bound); returns how
+ * many were found (k unless the bound or m cut it short).
+ *
+ * Visits the cells that overlap the cube [q - R, q + R], R = *radius at first (the caller's
+ * guess of the k-th distance); every point within R of q lies in those cells, so once the k-th
+ * key is at most R^2 (with a margin for rounding) no unvisited point can precede or tie it.
+ * Otherwise R doubles and only the new cells are visited. *radius returns the k-th distance
+ * found (the next query's guess). */
+static int64_t search(const Grid *g, const double *q, int64_t k, double bound2, double *radius,
+                      double *tk, int64_t *ti)
+{
+    int64_t cnt = 0;
+    /* margin: cell assignment and these bounds round (relative 1e-16 of the coordinates), so
+     * a point may sit a hair outside its cell: stop only with room to spare */
+    double qs = fabs(q[0]);
+    if (fabs(q[1]) > qs) qs = fabs(q[1]);
+    if (fabs(q[2]) > qs) qs = fabs(q[2]);
+    const double margin = 1e-7 * g->h + 1e-12 * (g->scale + qs);
+    const double rb = sqrt(bound2); /* inf without a bound */
+    double R = *radius;
+    if (!(R > 0)) R = g->h;
+    if (R > rb + 2 * margin) R = rb + 2 * margin;
+    int64_t o0[3] = {1, 1, 1}, o1[3] = {0, 0, 0}; /* visited box (empty) */
+    for (;;) {
+        int64_t a0[3], a1[3];
+        int whole = 1;
+        for (int a = 0; a < 3; a++) {
+            a0[a] = cell_of(g, a, q[a] - R);
+            a1[a] = cell_of(g, a, q[a] + R);
+            whole &= a0[a] == 0 && a1[a] == g->dim[a] - 1;
+        }
+        for (int64_t i = a0[0]; i <= a1[0]; i++) {
+            const int in_i = i >= o0[0] && i <= o1[0];
+            for (int64_t j = a0[1]; j <= a1[1]; j++) {
+                const int64_t row = (i * g->dim[1] + j) * g->dim[2];
+                /* the cells of a row are contiguous in the sorted points: one or two spans
+                 * (around the part visited already) */
+                if (in_i && j >= o0[1] && j <= o1[1]) {
+                    if (a0[2] < o0[2])
+                        scan(g, q, g->start[row + a0[2]], g->start[row + o0[2]], k, bound2, tk,
+                             ti, &cnt);
+                    if (o1[2] < a1[2])
+                        scan(g, q, g->start[row + o1[2] + 1], g->start[row + a1[2] + 1], k,
+                             bound2, tk, ti, &cnt);
+                } else {
+                    scan(g, q, g->start[row + a0[2]], g->start[row + a1[2] + 1], k, bound2, tk,
+                         ti, &cnt);
+                }
+            }
+        }
+        for (int a = 0; a < 3; a++) {
+            o0[a] = a0[a];
+            o1[a] = a1[a];
+        }
+        if (whole) break; /* every cell visited */
+        const double lb = R - margin; /* every point within lb of q has been seen */
+        if (lb > 0) {
+            if (lb >= rb) break; /* the whole ball is covered */
+            if (cnt == k && tk[k - 1] <= lb * lb) break;
+        }
+        R *= 2;
+        if (R > rb + 2 * margin) R = rb + 2 * margin;
+    }
+    if (cnt > 0) *radius = sqrt(tk[cnt - 1]);
+    return cnt;
+}
+
+typedef struct {
+    const double *q, *r;
+    int64_t n, m, k, c0, c1;
+    double bound2;
+    int ball;
+    int64_t *idx;
+    double *key;
+    int failed;
+} Job;
+
+static void *run_job(void *arg)
+{
+    Job *jb = (Job *)arg;
+    const int64_t n = jb->n, m = jb->m, k = jb->k;
+    const double bound2 = jb->bound2 < 0 ? INFINITY : jb->bound2;
+    double *tk = (double *)malloc((size_t)k * sizeof(double));
+    int64_t *ti = (int64_t *)malloc((size_t)k * sizeof(int64_t));
+    if (!tk || !ti) {
+        free(tk); free(ti);
+        jb->failed = 1;
+        return NULL;
+    }
+    /* ball: cells of the radius, so a query looks at about 27 of them */
+    const double min_h = jb->bound2 >= 0 && jb->ball ? sqrt(jb->bound2) : 0;
+    for (int64_t c = jb->c0; c < jb->c1; c++) {
+        Grid g;
+        if (grid_build(&g, jb->r + c * m * 3, m, min_h)) {
+            jb->failed = 1;
+            break;
+        }
+        double guess = jb->bound2 >= 0 ? sqrt(jb->bound2) : g.h;
+        for (int64_t i = 0; i < n; i++) {
+            const double *q = jb->q + (c * n + i) * 3;
+            int64_t *oi = jb->idx + (c * n + i) * k;
+            double *ok = jb->key + (c * n + i) * k;
+            int64_t cnt = search(&g, q, k, bound2, &guess, tk, ti);
+            if (jb->bound2 >= 0) guess = sqrt(jb->bound2);
+            if (jb->ball && cnt == 0) { /* empty ball: the nearest point, wherever it is */
+                double r1 = g.h;
+                search(&g, q, 1, INFINITY, &r1, tk, ti);
+                cnt = 1;
+            }
+            for (int64_t s = 0; s < k; s++) {
+                if (s < cnt) {
+                    oi[s] = ti[s];
+                    ok[s] = tk[s];
+                } else if (jb->ball) {
+                    oi[s] = ti[0];
+                    ok[s] = tk[0];
+                } else {
+                    oi[s] = m;
+                    ok[s] = INFINITY;
+                }
+            }
+        }
+        grid_free(&g);
+    }
+    free(tk);
+    free(ti);
+    return NULL;
+}
+
+static PyObject *knn(PyObject *self, PyObject *args)
+{
+    Py_buffer qb, rb, ib, kb;
+    Py_ssize_t b, n, m, k;
+    double bound2;
+    int ball, threads;
+    if (!PyArg_ParseTuple(args, "y*y*nnnndiiw*w*", &qb, &rb, &b, &n, &m, &k, &bound2, &ball,
+                          &threads, &ib, &kb))
+        return NULL;
+    PyObject *ret = NULL;
+    if (b < 0 || n < 0 || m < 1 || k < 1 || (bound2 < 0 && k > m)) {
+        PyErr_SetString(PyExc_ValueError, "knn: bad sizes (need m >= 1, 1 <= k, k <= m "
+                                          "without a bound)");
+    } else if (qb.len != (Py_ssize_t)(b * n * 3 * sizeof(double)) ||
+               rb.len != (Py_ssize_t)(b * m * 3 * sizeof(double)) ||
+               ib.len != (Py_ssize_t)(b * n * k * sizeof(int64_t)) ||
+               kb.len != (Py_ssize_t)(b * n * k * sizeof(double))) {
+        PyErr_SetString(PyExc_ValueError, "knn: buffer sizes do not match (b, n, 3), (b, m, 3), "
+                                          "(b, n, k)");
+    } else {
+        if (threads < 1) threads = 1;
+        if (threads > b) threads = (int)(b > 0 ? b : 1);
+        if (threads > 64) threads = 64;
+        Job jobs[64];
+        pthread_t tid[64];
+        int started[64] = {0};
+        int failed = 0;
+        Py_BEGIN_ALLOW_THREADS
+        for (int t = 0; t < threads; t++) {
+            Job *jb = &jobs[t];
+            jb->q = (const double *)qb.buf;
+            jb->r = (const double *)rb.buf;
+            jb->n = n; jb->m = m; jb->k = k;
+            jb->c0 = b * t / threads;
+            jb->c1 = b * (t + 1) / threads;
+            jb->bound2 = bound2;
+            jb->ball = ball;
+            jb->idx = (int64_t *)ib.buf;
+            jb->key = (double *)kb.buf;
+            jb->failed = 0;
+        }
+        for (int t = 1; t < threads; t++)
+            started[t] = pthread_create(&tid[t], NULL, run_job, &jobs[t]) == 0;
+        for (int t = 1; t < threads; t++)
+            if (!started[t]) run_job(&jobs[t]); /* no thread: do its share here */
+        run_job(&jobs[0]);
+        for (int t = 1; t < threads; t++)
+            if (started[t]) pthread_join(tid[t], NULL);
+        for (int t = 0; t < threads; t++) failed |= jobs[t].failed;
+        Py_END_ALLOW_THREADS
+        if (failed) {
+            PyErr_NoMemory();
+        } else {
+            Py_INCREF(Py_None);
+            ret = Py_None;
+        }
+    }
+    PyBuffer_Release(&qb);
+    PyBuffer_Release(&rb);
+    PyBuffer_Release(&ib);
+    PyBuffer_Release(&kb);
+    return ret;
+}
+
+static PyMethodDef methods[] = {
+    {"knn", knn, METH_VARARGS,
+     "knn(q (b, n, 3) f64, r (b, m, 3) f64, b, n, m, k, bound2, ball, threads, "
+     "out_idx (b, n, k) i64, out_key (b, n, k) f64): exact k nearest by the tie rule"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_nn_native", NULL, -1, methods};
+
+PyMODINIT_FUNC PyInit__nn_native(void) { return PyModule_Create(&module); }
