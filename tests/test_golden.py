@@ -12,6 +12,13 @@ many near-equal neighbour distances, at which the former fp32-matmul distances p
 by rounding: 67 of 5.5·10⁴ k-NN and ball rows differed from the exact ones, by key gaps ≤ 1e-9,
 and the output moved by up to 1.4e-3. Random input, like real crops, has no such near-ties.
 
+The values were rewritten once, by the code of commit 002a6f9 (main after the merge of the ops
+rewrite), unchanged otherwise: that merge also made ``TemporalCompletionNet.step`` run one code
+path whatever the batch-mates' ages, and a fresh tracklet's window is now its current frame in
+every slot (duplicated points in the window's ball query) instead of the current frame once. That
+moved the first step's outputs by up to 5.8e-3 (steps 2 and 3 were unchanged, to the bit), so the
+file written before it failed on main.
+
 Regenerate (only on purpose) with ``python -m tests.test_golden``.
 """
 
