@@ -19,4 +19,9 @@ setup(ext_modules=[
               extra_compile_args=flags, optional=True),
     Extension("kittishape.ops._nn_native", ["kittishape/ops/_nn_native.c"],
               extra_compile_args=flags + link, extra_link_args=link, optional=True),
+    # `omp simd` reductions only (no OpenMP runtime)
+    Extension("kittishape.ops._fused_native", ["kittishape/ops/_fused_native.c"],
+              extra_compile_args=flags + link + ([] if sys.platform == "win32"
+                                                 else ["-fopenmp-simd"]),
+              extra_link_args=link, optional=True),
 ])

@@ -12,6 +12,7 @@ from kittishape.model.config import PRESETS
 from kittishape.model.io import load_weights, save_weights
 from kittishape.model.network import TemporalCompletionNet, TrackState
 from kittishape.model.tnet import AlignTNet
+from kittishape.ops import fused as fused_mod
 
 TINY = PRESETS["tiny"]
 
@@ -127,3 +128,82 @@ def test_bad_weights_are_user_errors(tmp_path):
     save_file({"x": torch.zeros(2)}, str(other), metadata={"format": "something"})
     with pytest.raises(UserError, match="not a kittishape"):
         load_weights(other)
+
+
+# ------------------------------------------------------------------ fused inference kernels
+def _perturbed(cfg) -> TemporalCompletionNet:
+    """A network whose every LayerNorm and zero-initialised head does something."""
+    torch.manual_seed(3)
+    net = TemporalCompletionNet(cfg).eval()
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, torch.nn.LayerNorm):
+                m.weight.add_(0.3 * torch.randn_like(m.weight))
+                m.bias.add_(0.2 * torch.randn_like(m.bias))
+        net.refiner.head.weight.normal_(0, 0.1)
+    return net
+
+
+@pytest.mark.skipif(not fused_mod._ENABLED, reason="the fused kernels are not built")
+@pytest.mark.parametrize("preset", ["tiny", "cpu512"])
+def test_fused_inference_equals_the_plain_layers(preset, monkeypatch):
+    """The fused path (mm + one pass per row, pooled and split layers, gather-mean GCN) gives
+    the plain torch layers' outputs to float32 rounding: the encoder and the refiner on the same
+    inputs, and whole steps (where a neighbour whose distance ties to ~1e-7 may flip: rare)."""
+    cfg = PRESETS[preset]
+    net = _perturbed(cfg)
+    torch.manual_seed(4)
+    x = torch.rand(3, 3, cfg.n_points, 3) - 0.5
+    box = torch.rand(3, 3) * 0.5 + 0.3
+    outs, parts = {}, {}
+    for on in (True, False):
+        monkeypatch.setattr(fused_mod, "_ENABLED", on)
+        states = [TrackState() for _ in range(3)]
+        outs[on] = [net.step(states, x[t], box=box) for t in range(3)]
+        with torch.no_grad():
+            ref = outs[True][2]  # the same refiner inputs for both paths
+            is_ctrl = torch.arange(cfg.n_out) < cfg.n_control
+            current = ref.enc.aligned[0][:, : cfg.n_fe]
+            parts[on] = (net.encoder(x[2], box), net.refiner(ref.p_in, is_ctrl, current,
+                                                             current.repeat(1, 2, 1)))
+    (enc_a, (fin_a, g_a)), (enc_b, (fin_b, g_b)) = parts[True], parts[False]
+    torch.testing.assert_close(enc_a.code, enc_b.code, atol=1e-5, rtol=1e-5)
+    for r_a, r_b in zip(enc_a.rot + enc_a.trans, enc_b.rot + enc_b.trans):
+        torch.testing.assert_close(r_a, r_b, atol=1e-5, rtol=0)
+    assert torch.equal(g_a, g_b)
+    assert (fin_a - fin_b).abs().max() < 1e-5
+    assert (fin_a - ref.p_in).abs().max() > 1e-3  # the refiner acted
+    for a, b in zip(outs[True], outs[False]):
+        close = ((a.final - b.final).abs().max(-1).values < 1e-5).float().mean()
+        assert close > 0.99
+        torch.testing.assert_close(a.rotation, b.rotation, atol=1e-5, rtol=0)
+
+
+@pytest.mark.skipif(not fused_mod._ENABLED, reason="the fused kernels are not built")
+def test_fused_kernels_match_torch_on_odd_sizes():
+    torch.manual_seed(5)
+    for r, c, group, nb in [(7, 5, 0, 1), (9, 48, 3, 3), (12, 32, 4, 1), (1, 256, 1, 1),
+                            (10, 37, 5, 2), (0, 16, 0, 1)]:
+        y = torch.randn(r, c)
+        bias = torch.randn(nb, c)
+        norm = torch.nn.LayerNorm(c)
+        with torch.no_grad():
+            norm.weight.normal_()
+            norm.bias.normal_()
+            want = torch.relu(norm(y + bias.repeat_interleave(max(r // nb, 1), 0)[:r]))
+            got = fused_mod.ln_relu(y.clone(), bias, norm, group)
+        if group:
+            want = want.view(-1, group, c).max(1).values
+        torch.testing.assert_close(got, want, atol=2e-5, rtol=1e-5)
+    # the local feature's first layer, from the indices
+    pts, ctr = torch.rand(2, 30, 3), torch.rand(2, 11, 3)
+    idx = torch.randint(0, 30, (2, 11, 4))
+    lin, norm = torch.nn.Linear(3, 24), torch.nn.LayerNorm(24)
+    with torch.no_grad():
+        rel = (torch.gather(pts, 1, idx.reshape(2, -1, 1).expand(-1, -1, 3)).view(2, 11, 4, 3)
+               - ctr[:, :, None]) / 0.2
+        want = torch.relu(norm(lin(rel))).reshape(-1, 24)
+        got = fused_mod.ball_linear_ln_relu(pts, ctr, idx, 0.2, lin, norm)
+    torch.testing.assert_close(got, want, atol=2e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="out of range"):
+        fused_mod.ball_linear_ln_relu(pts, ctr, idx + 30, 0.2, lin, norm)

@@ -17,6 +17,7 @@ from torch import nn
 
 from kittishape.model.config import ModelConfig
 from kittishape.model.layers import PointMLP
+from kittishape.ops import fused
 from kittishape.ops.ball_query import ball_query, group
 from kittishape.ops.knn import knn_indices
 
@@ -32,6 +33,16 @@ class LocalFeature(nn.Module):
     def forward(self, centres: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         """centres (B, M, 3), points (B, N, 3) → (B, M, C)."""
         idx = ball_query(centres, points, self.radius, self.k)
+        first, norm = self.mlp.blocks()[0]
+        if fused.usable(points) and norm is not None:
+            # the first layer straight from the indices (the grouped coordinates are never
+            # built), the rest on the (B·M·k, C) rows, max over each centre's k slots fused
+            b, m, k = idx.shape
+            h = fused.ball_linear_ln_relu(points, centres, idx, self.radius, first, norm,
+                                          slot=None if len(self.mlp.blocks()) == 1 else "ball")
+            if len(self.mlp.blocks()) == 1:
+                return h.view(b, m, k, -1).amax(dim=2)
+            return self.mlp.fused(h.view(b * m, k, -1), pool=True, start=1).view(b, m, -1)
         rel = (group(points, idx) - centres[:, :, None]) / self.radius
         return self.mlp(rel).max(dim=2).values
 
@@ -60,6 +71,15 @@ class GraphConv(nn.Module):
 
     def forward(self, h: torch.Tensor, nbr: torch.Tensor) -> torch.Tensor:
         """h (B, M, C), nbr (B, M, k) → (B, M, C_out)."""
+        if fused.usable(h):
+            # the neighbours' mean by one gather-and-average (embedding_bag), both products
+            # into one buffer, then bias + LayerNorm + ReLU in one pass
+            b, m, c = h.shape
+            flat = h.reshape(b * m, c)
+            rows = (nbr + torch.arange(b)[:, None, None] * m).reshape(b * m, -1)
+            agg = torch.nn.functional.embedding_bag(rows, flat, mode="mean")
+            y = torch.mm(flat, self.self_w.weight.t()).addmm_(agg, self.nbr_w.weight.t())
+            return fused.ln_relu(y, self.self_w.bias, self.norm).view(b, m, -1)
         agg = group(h, nbr).mean(dim=2)
         return torch.relu(self.norm(self.self_w(h) + self.nbr_w(agg)))
 
