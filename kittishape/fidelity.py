@@ -19,7 +19,8 @@ included), from the files a run writes:
   changes between t and t + 5 are taken out by the tracker's boxes. It asks whether the
   completion predicts the sides of the car seen later, which an observation alone cannot.
 
-Nearest-neighbour distances use :func:`kittishape.ops.knn.nn_sq_dist` (float64).
+Nearest-neighbour distances use :func:`kittishape.ops.nn_np.nn_sq_np` (float64, the tie rule's
+keys; the values of :func:`kittishape.ops.knn.nn_sq_dist` without a torch import).
 """
 
 from __future__ import annotations
@@ -28,12 +29,11 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import torch
 
 from kittishape.boxes import rotvec_to_matrix
 from kittishape.errors import UserError
 from kittishape.formats.ply import read_ply
-from kittishape.ops.knn import nn_sq_dist
+from kittishape.ops.nn_np import nn_sq_np
 
 FUTURE = 5  # future fidelity looks this many frames ahead
 COLUMNS = ["track_id", "tracklet", "frame", "n_observed", "fidelity_x1e4", "future_frame",
@@ -43,11 +43,7 @@ COLUMNS = ["track_id", "tracklet", "frame", "n_observed", "fidelity_x1e4", "futu
 def nn_sq(query: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """(N,) squared distance from every point of ``query`` (N, 3) to its nearest in ``ref``
     (M, 3), float64."""
-    q = torch.as_tensor(np.asarray(query, np.float64).reshape(1, -1, 3))
-    r = torch.as_tensor(np.asarray(ref, np.float64).reshape(1, -1, 3))
-    if q.shape[1] == 0 or r.shape[1] == 0:
-        return np.full(q.shape[1], np.nan)
-    return nn_sq_dist(q, r)[0].numpy()
+    return nn_sq_np(query, ref)
 
 
 def fidelity(observed: np.ndarray, output: np.ndarray) -> float:

@@ -71,12 +71,56 @@ def resample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray
     return points[idx]
 
 
-def crop_box(scan_xyz: np.ndarray, row: TrackRow, calib: Calib, cfg: CropConfig
-             ) -> tuple[np.ndarray, np.ndarray, float]:
+class ScanIndex:
+    """A scan's points bucketed by a coarse xy grid (``cell`` metres), built once per scan, so
+    that each box's crop looks at the points of the few cells around it instead of all of them.
+
+    :meth:`candidates` returns indices in ascending order, a superset of every point within
+    ``reach`` of the centre in xy: the crop then runs its exact test on those rows only, and
+    gets the same points in the same order as from the whole scan.
+    """
+
+    CLIP = 4096  # cells either side of the origin (16 km); points beyond share the edge cells
+
+    def __init__(self, scan_xyz: np.ndarray, cell: float = 4.0) -> None:
+        self.cell = float(cell)
+        i, j = self._cells(scan_xyz[:, 0], scan_xyz[:, 1])
+        # a grid just large enough for this scan: cells (lo_i + a, lo_j + b)
+        self.lo = (int(i.min()), int(j.min())) if len(i) else (0, 0)
+        self.shape = ((int(i.max()) - self.lo[0] + 1, int(j.max()) - self.lo[1] + 1)
+                      if len(i) else (1, 1))
+        key = (i - self.lo[0]) * self.shape[1] + (j - self.lo[1])
+        self.order = np.argsort(key, kind="stable")
+        counts = np.bincount(key, minlength=self.shape[0] * self.shape[1])
+        self.start = np.concatenate([[0], np.cumsum(counts)])
+
+    def _cells(self, x, y) -> tuple[np.ndarray, np.ndarray]:
+        f = [np.floor(np.asarray(v, np.float64) / self.cell) for v in (x, y)]
+        i, j = (np.clip(v, -self.CLIP, self.CLIP).astype(np.int64) for v in f)
+        return i, j
+
+    def candidates(self, cx: float, cy: float, reach: float) -> np.ndarray:
+        """Ascending indices of the points in the cells within ``reach`` (+ one cell) of
+        (cx, cy)."""
+        (i0, j0), (i1, j1) = (self._cells(cx - reach, cy - reach),
+                              self._cells(cx + reach, cy + reach))
+        rows, cols = self.shape
+        i0, i1 = max(int(i0) - 1 - self.lo[0], 0), min(int(i1) + 1 - self.lo[0], rows - 1)
+        j0, j1 = max(int(j0) - 1 - self.lo[1], 0), min(int(j1) + 1 - self.lo[1], cols - 1)
+        if i0 > i1 or j0 > j1:
+            return np.zeros(0, np.int64)
+        parts = [self.order[self.start[i * cols + j0]:self.start[i * cols + j1 + 1]]
+                 for i in range(i0, i1 + 1)]
+        return np.sort(np.concatenate(parts))
+
+
+def crop_box(scan_xyz: np.ndarray, row: TrackRow, calib: Calib, cfg: CropConfig,
+             index: ScanIndex | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """Points of a scan inside one box, in the metric object frame.
 
     Args:
         scan_xyz: (N, 3) velodyne points, metres.
+        index: the scan's :class:`ScanIndex` (same result, faster for many boxes per scan).
 
     Returns:
         (k, 3) float64 points in the metric object frame, the (4, 4) object → velodyne transform,
@@ -86,6 +130,8 @@ def crop_box(scan_xyz: np.ndarray, row: TrackRow, calib: Calib, cfg: CropConfig
     diag = box_diagonal(row)
     # cheap cylinder pre-filter in velodyne xy before the full transform
     reach = diag / 2 + cfg.margin
+    if index is not None:
+        scan_xyz = scan_xyz[index.candidates(o2v[0, 3], o2v[1, 3], reach)]
     d = scan_xyz[:, :2] - o2v[:2, 3]
     near = scan_xyz[(d * d).sum(axis=1) <= reach * reach]
     obj = transform(near.astype(np.float64), np.linalg.inv(o2v))
@@ -96,9 +142,11 @@ def crop_box(scan_xyz: np.ndarray, row: TrackRow, calib: Calib, cfg: CropConfig
 
 
 def normalise_frame(scan_xyz: np.ndarray, row: TrackRow, calib: Calib, cfg: CropConfig,
-                    tracklet: str, rng: np.random.Generator) -> NormalisedFrame:
-    """Crop one box from a scan and normalise it (see module docstring)."""
-    obj, o2v, diag = crop_box(scan_xyz, row, calib, cfg)
+                    tracklet: str, rng: np.random.Generator, index: ScanIndex | None = None
+                    ) -> NormalisedFrame:
+    """Crop one box from a scan and normalise it (see module docstring); ``index``: the scan's
+    :class:`ScanIndex` (same result)."""
+    obj, o2v, diag = crop_box(scan_xyz, row, calib, cfg, index)
     observed = (obj / diag).astype(np.float32)
     if len(observed) >= max(cfg.min_points, 1):
         pts = resample(observed, cfg.n_points, rng)

@@ -54,9 +54,9 @@ from kittishape.errors import BadScanError, NoTracksError, UserError
 from kittishape.formats.atomic import atomic_write_text, remove_stale_temps
 from kittishape.formats.kitti import TrackRow, format_track_line, read_text
 from kittishape.formats.ply import write_ply
-from kittishape.frames import CropConfig, NormalisedFrame, normalise_frame
+from kittishape.frames import CropConfig, NormalisedFrame, ScanIndex, normalise_frame
 from kittishape.methods import Completion, CompletionMethod, make_method
-from kittishape.ops.chamfer import chamfer_np
+from kittishape.ops.nn_np import chamfer_np
 from kittishape.tracklets import Tracklet, build_tracklets
 
 AB3DMOT_CAR_THRESHOLD = 3.24  # AB3DMOT's own Car score threshold (PointRCNN detections)
@@ -460,9 +460,10 @@ class CompletionPipeline:
         self.timings["read_s"] += time.perf_counter() - t
         t = time.perf_counter()
         ready: list[tuple[Tracklet, NormalisedFrame]] = []
+        index = ScanIndex(scan) if len(items) > 1 else None  # the same crops, found faster
         for tl, row in items:
             rng = np.random.default_rng(_seed_of(cfg.seed, self.seq.seq, tl.key, frame))
-            nf = normalise_frame(scan, row, self.seq.calib, cfg.crop, tl.key, rng)
+            nf = normalise_frame(scan, row, self.seq.calib, cfg.crop, tl.key, rng, index)
             if len(nf.points):
                 ready.append((tl, nf))
             else:

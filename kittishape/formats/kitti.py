@@ -105,9 +105,9 @@ def read_velodyne(path: Path) -> np.ndarray:
                                  "(truncated? N x 4 float32 expected)")
     scan = np.frombuffer(data, dtype="<f4").reshape(-1, 4).astype(np.float32)
     xyz = scan[:, :3]
-    bad = ~np.isfinite(xyz).all(axis=1)
-    bad[~bad] = (np.abs(xyz[~bad]) > MAX_COORD).any(axis=1)
-    if bad.any():
+    # one reduction for the common case (NaN propagates through max and fails the test)
+    if not np.abs(xyz).max() <= MAX_COORD:
+        bad = ~(np.abs(xyz) <= MAX_COORD).all(axis=1)  # non-finite or too far
         raise BadScanError(path, f"{int(bad.sum())} of {len(scan)} points have non-finite or "
                             f"implausible coordinates (beyond {MAX_COORD:.0f} m): corrupt")
     return scan

@@ -4,10 +4,13 @@
  * The tie rule of kittishape.ops.knn, exactly: neighbours are ordered by the key (d2, j) with
  * d2 = ((rx - qx)^2 + (ry - qy)^2) + (rz - qz)^2 in double precision (in that order; built with
  * -ffp-contract=off, so no FMA changes the rounding) and j the reference index; equal keys go to
- * the smaller index. The grid only decides which points are looked at: the search visits rings of
- * cells around the query's cell until no point outside the rings can precede (or tie) the k-th
- * key, with a safety margin far above the rounding of the cell assignment, so the result is the
- * brute-force one whatever the cell size.
+ * the smaller index. The grid only decides which points are looked at: queries are taken in cell
+ * order; each visits the cells overlapping a cube around it, doubling the cube until no point
+ * outside it can precede (or tie) the k-th key; a query far from the cloud (the next cube would
+ * hold more cells than the cloud occupies) visits the occupied cells nearest first instead,
+ * until the nearest unvisited cell is farther than the k-th key. Every bound carries a safety
+ * margin far above the rounding of the cell assignment, so the result is the brute-force one
+ * whatever the cell size.
  *
  * knn(q, r, b, n, m, k, bound2, ball, threads, out_idx, out_key):
  *   q (b, n, 3) and r (b, m, 3) C-contiguous float64 buffers; out_idx (b, n, k) int64 and
@@ -27,6 +30,14 @@
 #include <string.h>
 
 #define MAX_DIM 256 /* cells per axis */
+/* tuning (measured on car crops and completions): cell edge sqrt(HF * bbox area / m), and
+ * the largest first guess of the k-th distance, in cells */
+#ifndef HF
+#define HF 8.0
+#endif
+#ifndef GUESS_MAX
+#define GUESS_MAX 1.0
+#endif
 
 typedef struct {
     double lo[3], h, inv_h, scale;
@@ -35,6 +46,9 @@ typedef struct {
     double *pts;    /* (3, m) x, y, z rows of the points sorted by cell (in a cell by index) */
     int64_t m;
     int64_t *ids;   /* (m,) their indices */
+    int64_t n_occ;  /* occupied cells, and of each: its id, (i, j, l) and the lower corner */
+    int64_t *occ_id, *occ_ijl;
+    double *occ_lo; /* (3, n_occ) */
 } Grid;
 
 static inline int64_t cell_of(const Grid *g, int a, double v)
@@ -45,8 +59,9 @@ static inline int64_t cell_of(const Grid *g, int a, double v)
     return (int64_t)c;
 }
 
-/* Cell size: about `per_cell` points per occupied cell if the cloud is a surface (car crops
- * are), at least `min_h` (the ball radius), the cell counts capped. */
+/* Cell size: a few points per occupied cell if the cloud is a surface (car crops are), at least
+ * `min_h` (the ball radius), the cell counts capped; then the points sorted by cell and the list
+ * of occupied cells (for far queries). */
 static int grid_build(Grid *g, const double *r, int64_t m, double min_h)
 {
     double lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
@@ -62,7 +77,7 @@ static int grid_build(Grid *g, const double *r, int64_t m, double min_h)
         if (ext[a] > emax) emax = ext[a];
     }
     const double area = 2 * (ext[0] * ext[1] + ext[1] * ext[2] + ext[2] * ext[0]);
-    double h = area > 0 ? sqrt(4.0 * area / (double)m) : emax / (double)(m > 1 ? m : 1);
+    double h = area > 0 ? sqrt(HF * area / (double)m) : emax / (double)(m > 1 ? m : 1);
     if (h < min_h) h = min_h;
     if (!(h > 0)) h = 1.0; /* a single point (or all equal) */
     for (;;) {
@@ -124,12 +139,37 @@ static int grid_build(Grid *g, const double *r, int64_t m, double min_h)
     }
     free(fill);
     free(cell);
+    g->n_occ = 0;
+    for (int64_t c = 0; c < cells; c++) g->n_occ += g->start[c + 1] > g->start[c];
+    g->occ_id = (int64_t *)malloc((size_t)(g->n_occ + 1) * sizeof(int64_t));
+    g->occ_ijl = (int64_t *)malloc((size_t)(g->n_occ + 1) * 3 * sizeof(int64_t));
+    g->occ_lo = (double *)malloc((size_t)(g->n_occ + 1) * 3 * sizeof(double));
+    if (!g->occ_id || !g->occ_ijl || !g->occ_lo) {
+        free(g->start); free(g->pts); free(g->ids);
+        free(g->occ_id); free(g->occ_ijl); free(g->occ_lo);
+        g->start = NULL; g->pts = NULL; g->ids = NULL;
+        g->occ_id = NULL; g->occ_ijl = NULL; g->occ_lo = NULL;
+        return -1;
+    }
+    int64_t o = 0;
+    for (int64_t c = 0; c < cells; c++) {
+        if (g->start[c + 1] == g->start[c]) continue;
+        const int64_t ijl[3] = {c / (g->dim[1] * g->dim[2]), (c / g->dim[2]) % g->dim[1],
+                                c % g->dim[2]};
+        g->occ_id[o] = c;
+        for (int a = 0; a < 3; a++) {
+            g->occ_ijl[3 * o + a] = ijl[a];
+            g->occ_lo[a * g->n_occ + o] = g->lo[a] + (double)ijl[a] * g->h;
+        }
+        o++;
+    }
     return 0;
 }
 
 static void grid_free(Grid *g)
 {
     free(g->start); free(g->pts); free(g->ids);
+    free(g->occ_id); free(g->occ_ijl); free(g->occ_lo);
 }
 
 /* Insert (key, id) into the sorted top list of capacity k holding *cnt entries. */
@@ -180,8 +220,64 @@ static void scan(const Grid *g, const double *q, int64_t s0, int64_t e, int64_t 
     }
 }
 
+/* The occupied cells outside the visited box [o0, o1], nearest first: each step takes the
+ * nearest unvisited cell (its box enlarged by the margin) and stops once that one cannot hold a
+ * point at or below the k-th key (or the bound). dist: scratch for n_occ values. */
+static void far_scan(const Grid *g, const double *q, int64_t k, double bound2, double margin,
+                     const int64_t *o0, const int64_t *o1, double *dist, double *tk,
+                     int64_t *ti, int64_t *cnt)
+{
+    const int64_t n = g->n_occ;
+    const double *lx = g->occ_lo, *ly = g->occ_lo + n, *lz = g->occ_lo + 2 * n;
+    const double h = g->h;
+    for (int64_t o = 0; o < n; o++) {
+        const int64_t *ijl = g->occ_ijl + 3 * o;
+        if (ijl[0] >= o0[0] && ijl[0] <= o1[0] && ijl[1] >= o0[1] && ijl[1] <= o1[1] &&
+            ijl[2] >= o0[2] && ijl[2] <= o1[2]) {
+            dist[o] = INFINITY; /* visited */
+            continue;
+        }
+        double dx = lx[o] - margin - q[0], dy = ly[o] - margin - q[1], dz = lz[o] - margin - q[2];
+        const double ex = q[0] - (lx[o] + h + margin), ey = q[1] - (ly[o] + h + margin),
+                     ez = q[2] - (lz[o] + h + margin);
+        dx = dx > ex ? dx : ex;
+        dy = dy > ey ? dy : ey;
+        dz = dz > ez ? dz : ez;
+        dx = dx > 0 ? dx : 0;
+        dy = dy > 0 ? dy : 0;
+        dz = dz > 0 ? dz : 0;
+        dist[o] = (dx * dx + dy * dy) + dz * dz;
+    }
+    /* the nearest cells first (one argmin each) until k points are in hand, then one pass
+     * over the rest with the k-th key as the bar */
+    for (;;) {
+        int64_t best = -1;
+        double bd = INFINITY;
+        for (int64_t o = 0; o < n; o++)
+            if (dist[o] < bd) {
+                bd = dist[o];
+                best = o;
+            }
+        if (best < 0) return;
+        const double thr = *cnt == k && tk[k - 1] < bound2 ? tk[k - 1] : bound2;
+        /* the box distance is a lower bound (the margin covers rounding); slack on top */
+        if (bd * (1 - 1e-9) > thr) return;
+        const int64_t c = g->occ_id[best];
+        scan(g, q, g->start[c], g->start[c + 1], k, bound2, tk, ti, cnt);
+        dist[best] = INFINITY;
+        if (*cnt == k) break;
+    }
+    for (int64_t o = 0; o < n; o++) {
+        const double thr = tk[k - 1] < bound2 ? tk[k - 1] : bound2;
+        if (dist[o] * (1 - 1e-9) <= thr) {
+            const int64_t c = g->occ_id[o];
+            scan(g, q, g->start[c], g->start[c + 1], k, bound2, tk, ti, cnt);
+        }
+    }
+}
+
 /* The k nearest of q (by the tie rule) with key <= bound2 (bound2 = inf: no bound); returns how
- * many were found (k unless the bound or m cut it short).
+ * many were found (k unless the bound or m cut it short). dist: scratch for far_scan.
  *
  * Visits the cells that overlap the cube [q - R, q + R], R = *radius at first (the caller's
  * guess of the k-th distance); every point within R of q lies in those cells, so once the k-th
@@ -189,7 +285,7 @@ static void scan(const Grid *g, const double *q, int64_t s0, int64_t e, int64_t 
  * Otherwise R doubles and only the new cells are visited. *radius returns the k-th distance
  * found (the next query's guess). */
 static int64_t search(const Grid *g, const double *q, int64_t k, double bound2, double *radius,
-                      double *tk, int64_t *ti)
+                      double *dist, double *tk, int64_t *ti)
 {
     int64_t cnt = 0;
     /* margin: cell assignment and these bounds round (relative 1e-16 of the coordinates), so
@@ -199,8 +295,10 @@ static int64_t search(const Grid *g, const double *q, int64_t k, double bound2, 
     if (fabs(q[2]) > qs) qs = fabs(q[2]);
     const double margin = 1e-7 * g->h + 1e-12 * (g->scale + qs);
     const double rb = sqrt(bound2); /* inf without a bound */
+    /* the previous query's k-th distance, but small: a far query (whose guess is large) is
+     * followed by near ones, and too large a cube scans far more points than the doublings */
     double R = *radius;
-    if (!(R > 0)) R = g->h;
+    if (!(R > 0) || R > GUESS_MAX * g->h) R = GUESS_MAX * g->h;
     if (R > rb + 2 * margin) R = rb + 2 * margin;
     int64_t o0[3] = {1, 1, 1}, o1[3] = {0, 0, 0}; /* visited box (empty) */
     for (;;) {
@@ -240,6 +338,18 @@ static int64_t search(const Grid *g, const double *q, int64_t k, double bound2, 
             if (lb >= rb) break; /* the whole ball is covered */
             if (cnt == k && tk[k - 1] <= lb * lb) break;
         }
+        /* far from the cloud: the next cube would hold more cells than the cloud occupies,
+         * so visit the occupied cells by their distance instead (nearest first, until the
+         * nearest unvisited one is farther than the k-th key) */
+        double next = 1;
+        for (int a = 0; a < 3; a++) {
+            const double w = floor(4 * R * g->inv_h) + 2;
+            next *= w < (double)g->dim[a] ? w : (double)g->dim[a];
+        }
+        if (next > 2.0 * (double)g->n_occ + 8) {
+            far_scan(g, q, k, bound2, margin, o0, o1, dist, tk, ti, &cnt);
+            break;
+        }
         R *= 2;
         if (R > rb + 2 * margin) R = rb + 2 * margin;
     }
@@ -264,8 +374,9 @@ static void *run_job(void *arg)
     const double bound2 = jb->bound2 < 0 ? INFINITY : jb->bound2;
     double *tk = (double *)malloc((size_t)k * sizeof(double));
     int64_t *ti = (int64_t *)malloc((size_t)k * sizeof(int64_t));
-    if (!tk || !ti) {
-        free(tk); free(ti);
+    double *dist = (double *)malloc((size_t)(4 * m + 72) * sizeof(double)); /* >= n_occ */
+    if (!tk || !ti || !dist) {
+        free(tk); free(ti); free(dist);
         jb->failed = 1;
         return NULL;
     }
@@ -277,16 +388,39 @@ static void *run_job(void *arg)
             jb->failed = 1;
             break;
         }
-        double guess = jb->bound2 >= 0 ? sqrt(jb->bound2) : g.h;
+        /* queries in cell order: neighbours in space follow each other, so the previous
+         * k-th distance is a good first guess and the cells stay in cache */
+        const int64_t cells = g.dim[0] * g.dim[1] * g.dim[2];
+        int64_t *qcell = (int64_t *)malloc((size_t)(n > 0 ? n : 1) * sizeof(int64_t));
+        int64_t *order = (int64_t *)malloc((size_t)(n > 0 ? n : 1) * sizeof(int64_t));
+        int64_t *fill = (int64_t *)calloc((size_t)cells + 1, sizeof(int64_t));
+        if (!qcell || !order || !fill) {
+            free(qcell); free(order); free(fill);
+            grid_free(&g);
+            jb->failed = 1;
+            break;
+        }
         for (int64_t i = 0; i < n; i++) {
+            const double *q = jb->q + (c * n + i) * 3;
+            qcell[i] = (cell_of(&g, 0, q[0]) * g.dim[1] + cell_of(&g, 1, q[1])) * g.dim[2]
+                       + cell_of(&g, 2, q[2]);
+            fill[qcell[i] + 1]++;
+        }
+        for (int64_t e = 0; e < cells; e++) fill[e + 1] += fill[e];
+        for (int64_t i = 0; i < n; i++) order[fill[qcell[i]]++] = i;
+        free(fill);
+        free(qcell);
+        double guess = jb->bound2 >= 0 ? sqrt(jb->bound2) : g.h;
+        for (int64_t oq = 0; oq < n; oq++) {
+            const int64_t i = order[oq];
             const double *q = jb->q + (c * n + i) * 3;
             int64_t *oi = jb->idx + (c * n + i) * k;
             double *ok = jb->key + (c * n + i) * k;
-            int64_t cnt = search(&g, q, k, bound2, &guess, tk, ti);
+            int64_t cnt = search(&g, q, k, bound2, &guess, dist, tk, ti);
             if (jb->bound2 >= 0) guess = sqrt(jb->bound2);
             if (jb->ball && cnt == 0) { /* empty ball: the nearest point, wherever it is */
                 double r1 = g.h;
-                search(&g, q, 1, INFINITY, &r1, tk, ti);
+                search(&g, q, 1, INFINITY, &r1, dist, tk, ti);
                 cnt = 1;
             }
             for (int64_t s = 0; s < k; s++) {
@@ -302,10 +436,12 @@ static void *run_job(void *arg)
                 }
             }
         }
+        free(order);
         grid_free(&g);
     }
     free(tk);
     free(ti);
+    free(dist);
     return NULL;
 }
 
