@@ -21,12 +21,17 @@ PAIRS = [f"{k}-{k + 1}" for k in range(1, GROUP)]
 COLUMNS = ["track_id", "tracklet", "group", "frame_a", "frame_b", "pair", "cd_x1e4"]
 
 
-def consistency_table(seq_dir: Path, frames: pd.DataFrame | None = None) -> pd.DataFrame:
+def consistency_table(seq_dir: Path, frames: pd.DataFrame | None = None,
+                      records: dict[str, list[dict]] | None = None) -> pd.DataFrame:
     """Recompute the consistency rows of one sequence's results folder from its PLYs.
 
     Args:
         seq_dir: ``OUT/SSSS`` holding ``frames.csv`` and the per-track PLYs.
         frames: the frames table, if already in memory.
+        records: per tracklet, its ``track.json`` records, if in memory: a tracklet whose
+            completed records all carry the pairs the run computed as it went
+            (:class:`StreamConsistency`) takes its rows from them instead of its PLYs (the same
+            values: the same clouds, the same arithmetic).
     """
     seq_dir = Path(seq_dir)
     if frames is None:
@@ -34,6 +39,10 @@ def consistency_table(seq_dir: Path, frames: pd.DataFrame | None = None) -> pd.D
     ok = frames[frames.status == "ok"].sort_values(["tracklet", "frame"])
     rows = []
     for key, g in ok.groupby("tracklet", sort=False):
+        streamed = _streamed_rows(str(key), (records or {}).get(str(key)))
+        if streamed is not None:
+            rows += streamed
+            continue
         plys = list(g.ply)
         fr = list(g.frame)
         clouds: dict[int, np.ndarray] = {}
@@ -43,13 +52,48 @@ def consistency_table(seq_dir: Path, frames: pd.DataFrame | None = None) -> pd.D
             for j in (i, i + 1):
                 if j not in clouds:
                     clouds[j] = _read_output(seq_dir / plys[j])
-            rows.append({
-                "track_id": int(g.track_id.iloc[0]), "tracklet": str(key), "group": i // GROUP,
-                "frame_a": int(fr[i]), "frame_b": int(fr[i + 1]), "pair": PAIRS[i % GROUP],
-                "cd_x1e4": 1e4 * chamfer_np(clouds[i], clouds[i + 1]),
-            })
+            rows.append(pair_row(int(g.track_id.iloc[0]), str(key), i, int(fr[i]), int(fr[i + 1]),
+                                 chamfer_np(clouds[i], clouds[i + 1])))
             clouds.pop(i - 1, None)
     return pd.DataFrame(rows, columns=COLUMNS)
+
+
+def pair_row(track_id: int, key: str, i: int, frame_a: int, frame_b: int, cd: float) -> dict:
+    """The table row of the pair (i, i + 1) of a tracklet's completed frames."""
+    return {"track_id": track_id, "tracklet": key, "group": i // GROUP, "frame_a": frame_a,
+            "frame_b": frame_b, "pair": PAIRS[i % GROUP], "cd_x1e4": 1e4 * cd}
+
+
+class StreamConsistency:
+    """One tracklet's pairs as its outputs arrive, in frame order (the streaming pipeline):
+    :meth:`add` returns what to keep on the frame's record (``cons``: the pair row ending at
+    this frame, or None), so the table needs no PLY read."""
+
+    KEY = "cons"
+
+    def __init__(self) -> None:
+        self.i = -1
+        self.prev: tuple[int, np.ndarray] | None = None
+
+    def add(self, track_id: int, key: str, frame: int, points: np.ndarray) -> dict | None:
+        self.i += 1
+        row = None
+        if self.prev is not None and (self.i - 1) % GROUP != GROUP - 1:
+            row = pair_row(track_id, key, self.i - 1, self.prev[0], frame,
+                           chamfer_np(self.prev[1], points))
+        self.prev = (frame, points)
+        return row
+
+
+def _streamed_rows(key: str, recs: list[dict] | None) -> list[dict] | None:
+    """The pair rows kept on a tracklet's records, or None unless every completed record has
+    its entry."""
+    if not recs:
+        return None
+    ok = sorted((r for r in recs if r.get("status") == "ok"), key=lambda r: r["frame"])
+    if not ok or not all(StreamConsistency.KEY in r for r in ok):
+        return None
+    return [r[StreamConsistency.KEY] for r in ok if r[StreamConsistency.KEY] is not None]
 
 
 FRAME_NEEDS = ("track_id", "tracklet", "frame", "status", "ply")

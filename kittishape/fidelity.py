@@ -89,9 +89,16 @@ def read_frames(seq_dir: Path) -> pd.DataFrame:
                        keep_default_na=True)
 
 
-def fidelity_table(seq_dir: Path, frames: pd.DataFrame | None = None
+def fidelity_table(seq_dir: Path, frames: pd.DataFrame | None = None,
+                   records: dict[str, list[dict]] | None = None
                    ) -> tuple[pd.DataFrame, str | None]:
     """Fidelity and future fidelity of every completed frame of one sequence's results folder.
+
+    Args:
+        records: per tracklet, its ``track.json`` records, if in memory: a tracklet whose
+            completed records all carry the figures the run computed as it went
+            (:class:`StreamFidelity`) takes its rows from them instead of its PLYs (the same
+            values: the same clouds, the same arithmetic).
 
     Returns:
         The table (:data:`COLUMNS`, one row per completed frame; NaN where a figure cannot be
@@ -105,6 +112,10 @@ def fidelity_table(seq_dir: Path, frames: pd.DataFrame | None = None
     rows: list[dict] = []
     n_missing = 0
     for key, g in ok.groupby("tracklet", sort=False):
+        streamed = _streamed_rows((records or {}).get(str(key)))
+        if streamed is not None:
+            rows += streamed
+            continue
         recs, missing = _tracklet_rows(seq_dir, str(key), list(g.itertuples()))
         rows += recs
         n_missing += missing
@@ -114,6 +125,13 @@ def fidelity_table(seq_dir: Path, frames: pd.DataFrame | None = None
         note = (f"{seq_dir}: {n_missing} completed frame(s) have no observed crop (*_obs.ply: "
                 "run made before they were written); their fidelity is left empty")
     return table, note
+
+
+def fidelity_row(track_id: int, key: str, frame: int, n_observed: int, fid: float,
+                 fut_frame: int | None, fut: float) -> dict:
+    return {"track_id": track_id, "tracklet": key, "frame": frame, "n_observed": n_observed,
+            "fidelity_x1e4": fid, "future_frame": np.nan if fut_frame is None else fut_frame,
+            "future_fidelity_x1e4": fut}
 
 
 def _tracklet_rows(seq_dir: Path, key: str, recs: list) -> tuple[list[dict], int]:
@@ -144,12 +162,48 @@ def _tracklet_rows(seq_dir: Path, key: str, recs: list) -> tuple[list[dict], int
             fid = fidelity(o, to_tracker_frame(out, *alignment_of(r)))
         if fut_frame is not None and (of := observed(fut_frame)) is not None:
             fut = fidelity(of, out)
-        rows.append({"track_id": int(r.track_id), "tracklet": key, "frame": f,
-                     "n_observed": int(r.n_points), "fidelity_x1e4": fid,
-                     "future_frame": np.nan if fut_frame is None else fut_frame,
-                     "future_fidelity_x1e4": fut})
+        rows.append(fidelity_row(int(r.track_id), key, f, int(r.n_points), fid, fut_frame, fut))
         cache.pop(f, None)  # frame f - 5, the only one looking ahead to f, is done
     return rows, n_missing
+
+
+class StreamFidelity:
+    """One tracklet's fidelity figures as its outputs arrive, in frame order (the streaming
+    pipeline): :meth:`add` puts ``fid`` (fidelity, future frame, future fidelity) on the frame's
+    record and fills in the future fidelity of the record 5 frames back; the outputs of the
+    last 5 frames are kept for that."""
+
+    KEY = "fid"
+
+    def __init__(self) -> None:
+        self.recent: dict[int, tuple[np.ndarray, dict]] = {}
+
+    def add(self, rec: dict, observed: np.ndarray, output: np.ndarray) -> None:
+        f = int(rec["frame"])
+        rv = np.array([rec[f"align_r{a}"] for a in "xyz"], float)
+        t = np.array([rec[f"align_t{a}"] for a in "xyz"], float)
+        fid = fidelity(observed, to_tracker_frame(output, np.nan_to_num(rv), np.nan_to_num(t)))
+        rec[self.KEY] = {"fidelity_x1e4": fid, "future_frame": None,
+                         "future_fidelity_x1e4": np.nan}
+        past = self.recent.pop(f - FUTURE, None)
+        if past is not None:
+            past[1][self.KEY]["future_frame"] = f
+            past[1][self.KEY]["future_fidelity_x1e4"] = fidelity(observed, past[0])
+        self.recent[f] = (output, rec)
+        for g in [g for g in self.recent if g <= f - FUTURE]:
+            del self.recent[g]
+
+
+def _streamed_rows(recs: list[dict] | None) -> list[dict] | None:
+    if not recs:
+        return None
+    ok = sorted((r for r in recs if r.get("status") == "ok"), key=lambda r: r["frame"])
+    if not ok or not all(StreamFidelity.KEY in r for r in ok):
+        return None
+    return [fidelity_row(int(r["track_id"]), str(r["tracklet"]), int(r["frame"]),
+                         int(r["n_points"]), r[StreamFidelity.KEY]["fidelity_x1e4"],
+                         r[StreamFidelity.KEY]["future_frame"],
+                         r[StreamFidelity.KEY]["future_fidelity_x1e4"]) for r in ok]
 
 
 def summarise_fidelity(tables: dict[str, pd.DataFrame]) -> pd.DataFrame:

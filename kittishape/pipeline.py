@@ -38,8 +38,9 @@ import math
 import shutil
 import time
 import zlib
-from collections import defaultdict
+from collections import defaultdict, deque
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -49,8 +50,10 @@ import numpy as np
 
 from kittishape import progress
 from kittishape.boxes import matrix_to_rotvec, rect_pose_to_box
+from kittishape.consistency import StreamConsistency
 from kittishape.datasets.kitti_tracking import KittiTrackingSequence
 from kittishape.errors import BadScanError, NoTracksError, UserError
+from kittishape.fidelity import StreamFidelity
 from kittishape.formats.atomic import atomic_write_text, remove_stale_temps
 from kittishape.formats.kitti import TrackRow, format_track_line, read_text
 from kittishape.formats.ply import write_ply
@@ -59,6 +62,8 @@ from kittishape.methods import Completion, CompletionMethod, make_method
 from kittishape.ops.nn_np import chamfer_np
 from kittishape.tracklets import Tracklet, build_tracklets
 
+FIGURE_THREADS = 2  # threads computing a stream's figures (by tracklet), with overlap
+FIGURE_BACKLOG = 512  # figure tasks that may wait before the stream waits for them
 AB3DMOT_CAR_THRESHOLD = 3.24  # AB3DMOT's own Car score threshold (PointRCNN detections)
 FRAME_COLUMNS = [
     "track_id", "tracklet", "type", "frame", "status", "n_points", "score", "h", "w", "l", "x",
@@ -198,6 +203,8 @@ class CompletionPipeline:
         lock: take the results folder's lock in :meth:`run` (a batch run holds it itself).
     """
 
+    OVERLAP = True  # the default of ``overlap`` (see :meth:`stream`)
+
     def __init__(self, cfg: PipelineConfig, quiet: bool = False, overwrite: bool = False,
                  method: CompletionMethod | None = None, strict: bool = False,
                  say: Say | None = None, lock: bool = True) -> None:
@@ -210,6 +217,7 @@ class CompletionPipeline:
         self._tracklets: list[Tracklet] | None = None
         self.label = f"{self.seq.name} {cfg.method}"  # the progress bar's label
         self.bars = True  # False: no progress bar even on a terminal (a Dask worker)
+        self.overlap = self.OVERLAP  # False: read, complete and write here, one by one
         self.skipped = 0  # finished tracklets that prepare() found
         self.timings: dict[str, float] = defaultdict(float)
 
@@ -257,7 +265,17 @@ class CompletionPipeline:
 
     def stream(self, tracklets: list[Tracklet]) -> StreamStats:
         """Complete the given (pending) tracklets frame by frame; each one's ``track.json`` is
-        written after its last frame."""
+        written after its last frame.
+
+        Three stages per frame, in order: read + crop (:meth:`_read_crop`), the method
+        (:meth:`_complete`, this thread), writes + figures (:meth:`_write_frame`: PLYs, CD to
+        truth, consistency pairs, fidelity, finished tracklets' ``track.json``). With
+        ``overlap`` (the default) the first and last run on two helper threads, one frame ahead
+        and behind the method: reading, cropping and writing are never what the method waits
+        for. Each stage still takes the frames in order on one thread, and every random draw is
+        seeded by (seed, sequence, tracklet, frame), so the outputs are the serial ones, byte
+        for byte.
+        """
         t0 = time.perf_counter()
         self.timings = defaultdict(float)
         by_frame, records, last_frame = self._index_frames(tracklets)
@@ -266,17 +284,54 @@ class CompletionPipeline:
                   for t in tracklets}
         gt = {t.track_id: self.seq.ground_truth_shape(t.track_id) for t in tracklets}
         ego = self.seq.ego_poses()
+        figures = {t.key: (StreamConsistency(), StreamFidelity()) for t in tracklets}
+        ends: dict[int, list[Tracklet]] = defaultdict(list)
+        for t in tracklets:
+            if t.key in last_frame:
+                ends[last_frame[t.key]].append(t)
         stats = StreamStats(tracklets=len(tracklets))
         frames_sorted = sorted(by_frame)
-        with progress.bar(frames_sorted, label=self.label, quiet=self.quiet or not self.bars
-                          ) as bar:
-            for frame in bar:
-                n_ok, bad = self._process_frame(frame, by_frame[frame], states, records, gt, ego)
-                stats.frames_completed += n_ok
-                stats.bad_scans += bad
-                for t, _ in by_frame[frame]:
-                    if last_frame.get(t.key) == frame:
-                        self._finish_tracklet(t, records[t.key])
+        n_fig = FIGURE_THREADS if self.overlap else 1
+        pools = ([ThreadPoolExecutor(1, thread_name_prefix=f"kittishape-{n}")
+                  for n in ("read", "write", *(f"figures{i}" for i in range(n_fig)))]
+                 if self.overlap else [_Inline() for _ in range(2 + n_fig)])
+        reader, writer, fig_pools = pools[0], pools[1], pools[2:]
+        # a tracklet's figures (its PLYs' consistency pairs, fidelity, CD to truth, then its
+        # track.json) on one of the figure threads, in frame order
+        shard = {t.key: fig_pools[i % n_fig] for i, t in enumerate(tracklets)}
+        writes: deque[Future] = deque()
+        figs: deque[Future] = deque()
+        try:
+            with progress.bar(frames_sorted, label=self.label,
+                              quiet=self.quiet or not self.bars) as bar:
+                ahead = (reader.submit(self._read_crop, frames_sorted[0],
+                                       by_frame[frames_sorted[0]], records)
+                         if frames_sorted else None)
+                for i, frame in enumerate(bar):
+                    ready, bad = ahead.result()
+                    if i + 1 < len(frames_sorted):
+                        nxt = frames_sorted[i + 1]
+                        ahead = reader.submit(self._read_crop, nxt, by_frame[nxt], records)
+                    done = self._complete(ready, states)
+                    stats.frames_completed += len(done)
+                    stats.bad_scans += bad
+                    writes.append(writer.submit(self._write_frame, done, records, gt, ego,
+                                                figures, ends.get(frame, []), shard, figs))
+                    while len(writes) > 2:  # bound what waits in memory
+                        writes.popleft().result()
+                    while len(figs) > FIGURE_BACKLOG:
+                        figs.popleft().result()
+                while writes:
+                    writes.popleft().result()
+                while figs:
+                    figs.popleft().result()
+        finally:
+            # after an error: no more reading ahead, but what the earlier frames handed on is
+            # finished (a tracklet that ended before the failure gets its track.json, as in a
+            # serial run)
+            reader.shutdown(wait=True, cancel_futures=True)
+            for pool in pools[1:]:
+                pool.shutdown(wait=True)
         for t in tracklets:  # tracklets with no scan at all
             if t.key not in last_frame:
                 self._finish_tracklet(t, records[t.key])
@@ -441,10 +496,10 @@ class CompletionPipeline:
         suffix = t.key[len(str(t.track_id)):]
         return self.out_dir / f"{t.track_id:04d}{suffix}"
 
-    def _process_frame(self, frame: int, items: list[tuple[Tracklet, TrackRow]],
-                       states: dict, records: dict, gt: dict, ego: np.ndarray | None
-                       ) -> tuple[int, int]:
-        """Crop and complete one frame's boxes; returns (frames completed, bad scans)."""
+    def _read_crop(self, frame: int, items: list[tuple[Tracklet, TrackRow]], records: dict
+                   ) -> tuple[list[tuple[Tracklet, NormalisedFrame]], int]:
+        """Read one frame's scan and crop its boxes; returns the crops to complete and 1 for
+        a bad scan (0 otherwise). Boxes that are not completed get their record here."""
         cfg = self.cfg
         t = time.perf_counter()
         try:
@@ -456,7 +511,7 @@ class CompletionPipeline:
                       f"bad_scan for {len(items)} track(s)")
             for tl, row in items:
                 records[tl.key].append(self._record(tl, row, "bad_scan", 0, e.reason))
-            return 0, 1
+            return [], 1
         self.timings["read_s"] += time.perf_counter() - t
         t = time.perf_counter()
         ready: list[tuple[Tracklet, NormalisedFrame]] = []
@@ -469,23 +524,46 @@ class CompletionPipeline:
             else:
                 records[tl.key].append(self._record(tl, row, "too_few_points", nf.n_observed))
         self.timings["crop_s"] += time.perf_counter() - t
-        for i in range(0, len(ready), cfg.batch_size):
-            chunk = ready[i : i + cfg.batch_size]
+        return ready, 0
+
+    def _complete(self, ready: list[tuple[Tracklet, NormalisedFrame]], states: dict
+                  ) -> list[tuple[Tracklet, NormalisedFrame, Completion]]:
+        """Run the method on one frame's crops, in batches of ``batch_size``."""
+        out = []
+        for i in range(0, len(ready), self.cfg.batch_size):
+            chunk = ready[i : i + self.cfg.batch_size]
             t = time.perf_counter()
             comps = self.method.step([states[tl.key] for tl, _ in chunk], [nf for _, nf in chunk])
             self.timings["method_s"] += time.perf_counter() - t
-            t = time.perf_counter()
-            for (tl, nf), comp in zip(chunk, comps):
-                records[tl.key].append(self._write_output(tl, nf, comp, gt.get(tl.track_id), ego))
-            self.timings["write_s"] += time.perf_counter() - t
-        return len(ready), 0
+            out += [(tl, nf, comp) for (tl, nf), comp in zip(chunk, comps)]
+        return out
+
+    def _write_frame(self, done: list[tuple[Tracklet, NormalisedFrame, Completion]],
+                     records: dict, gt: dict, ego: np.ndarray | None, figures: dict,
+                     ending: list[Tracklet], shard: dict, figs: deque[Future]) -> None:
+        """Write one frame's outputs; hand each record's figures, and the ``track.json`` of
+        the tracklets whose last frame this is, to the tracklet's figure thread."""
+        t = time.perf_counter()
+        for tl, nf, comp in done:
+            rec, points, observed = self._write_output(tl, nf, comp, ego)
+            records[tl.key].append(rec)
+            figs.append(shard[tl.key].submit(self._figures, rec, points, observed, comp.points,
+                                             gt.get(tl.track_id), nf.scale, tl,
+                                             figures[tl.key]))
+        for tl in ending:
+            figs.append(shard[tl.key].submit(self._finish_tracklet, tl, records[tl.key]))
+        self.timings["write_s"] += time.perf_counter() - t
 
     def _write_output(self, tl: Tracklet, nf: NormalisedFrame, comp: Completion,
-                      gt: np.ndarray | None, ego: np.ndarray | None) -> dict:
+                      ego: np.ndarray | None) -> tuple[dict, np.ndarray, np.ndarray]:
+        """Write a completed frame's PLYs; returns its record and the float32 points of the
+        output and the observed crop (what the PLYs hold)."""
         d = self._track_dir(tl)
         name = f"{nf.frame:06d}"
-        write_ply(d / f"{name}.ply", comp.points, ("kittishape normalised canonical object frame",))
-        write_ply(d / f"{name}_obs.ply", nf.observed,
+        points = np.ascontiguousarray(comp.points, dtype="<f4")
+        observed = np.ascontiguousarray(nf.observed, dtype="<f4")
+        write_ply(d / f"{name}.ply", points, ("kittishape normalised canonical object frame",))
+        write_ply(d / f"{name}_obs.ply", observed,
                   ("kittishape observed crop, normalised tracker-box frame",))
         velo = nf.to_velo(comp.to_tracker_frame())
         write_ply(d / f"{name}_velo.ply", velo, ("kittishape velodyne frame",))
@@ -498,11 +576,24 @@ class CompletionPipeline:
         for k, axis in enumerate("xyz"):
             rec[f"align_r{axis}"] = float(rv[k])
             rec[f"align_t{axis}"] = float(comp.translation[k])
-        if gt is not None:
-            rec["cd_gt_x1e4"] = 1e4 * chamfer_np(comp.points, gt / nf.scale)
         rec["ply"] = f"{d.name}/{name}.ply"
         rec["ply_velo"] = f"{d.name}/{name}_velo.ply"
-        return rec
+        return rec, points, observed
+
+    def _figures(self, rec: dict, points: np.ndarray, observed: np.ndarray, output: np.ndarray,
+                 gt: np.ndarray | None, scale: float, tl: Tracklet,
+                 figures: tuple[StreamConsistency, StreamFidelity]) -> None:
+        """A completed frame's figures, onto its record: CD to truth (simulated data), and what
+        the consistency and fidelity tables need (from the float32 points the PLYs hold, as
+        recomputing them from the files would)."""
+        t = time.perf_counter()
+        if gt is not None:
+            rec["cd_gt_x1e4"] = 1e4 * chamfer_np(output, gt / scale)
+        if len(points) and np.isfinite(points).all():
+            cons, fid = figures
+            rec[cons.KEY] = cons.add(tl.track_id, tl.key, int(rec["frame"]), points)
+            fid.add(rec, observed, points)
+        self.timings["figures_s"] += time.perf_counter() - t
 
     def _refined_box(self, nf: NormalisedFrame, comp: Completion) -> dict:
         """Tracker box composed with the inverse of the predicted alignment (camera coords)."""
@@ -534,6 +625,7 @@ class CompletionPipeline:
         from kittishape.consistency import consistency_table
 
         recs: list[dict] = []
+        by_tracklet: dict[str, list[dict]] = {}
         for t in self.tracklets:
             p = self._track_dir(t) / "track.json"
             if p.is_file():
@@ -542,16 +634,18 @@ class CompletionPipeline:
                     raise UserError(f"{p} is unreadable: rerun to complete tracklet {t.key} "
                                     "again")
                 recs += got
+                by_tracklet[t.key] = got
         df = pd.DataFrame(recs, columns=FRAME_COLUMNS)
         if len(df):
             df = df.sort_values(["frame", "track_id", "tracklet"], kind="stable")
         atomic_write_text(self.out_dir / "frames.csv", df.to_csv(index=False, float_format="%.6g"))
-        cons = consistency_table(self.out_dir, df)
+        # the figures the stream kept on the records (the PLYs only for older records)
+        cons = consistency_table(self.out_dir, df, by_tracklet)
         atomic_write_text(self.out_dir / "consistency.csv",
                           cons.to_csv(index=False, float_format="%.6g"))
         from kittishape.fidelity import fidelity_table
 
-        fid, _ = fidelity_table(self.out_dir, df)
+        fid, _ = fidelity_table(self.out_dir, df, by_tracklet)
         atomic_write_text(self.out_dir / "fidelity.csv", fid.to_csv(index=False,
                                                                     float_format="%.6g"))
         lines = []
@@ -562,6 +656,21 @@ class CompletionPipeline:
             lines.append(format_track_line(row, with_score=True))
         atomic_write_text(self.out_dir / "refined_tracks.txt", "\n".join(lines) + "\n")
         return df
+
+
+class _Inline:
+    """An executor that runs each task at once, on the calling thread (``overlap`` off)."""
+
+    def submit(self, fn, *args) -> Future:
+        f: Future = Future()
+        try:
+            f.set_result(fn(*args))
+        except BaseException as e:  # re-raised by result(), as a pool's future would
+            f.set_exception(e)
+        return f
+
+    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+        pass
 
 
 def _read_track_json(p: Path) -> list[dict] | None:

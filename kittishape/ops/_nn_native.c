@@ -46,6 +46,7 @@ typedef struct {
     double *pts;    /* (3, m) x, y, z rows of the points sorted by cell (in a cell by index) */
     int64_t m;
     int64_t *ids;   /* (m,) their indices */
+    const double *src; /* (m, 3) the points as given */
     int64_t n_occ;  /* occupied cells, and of each: its id, (i, j, l) and the lower corner */
     int64_t *occ_id, *occ_ijl;
     double *occ_lo; /* (3, n_occ) */
@@ -93,6 +94,7 @@ static int grid_build(Grid *g, const double *r, int64_t m, double min_h)
         h *= 1.25;
     }
     g->m = m;
+    g->src = r;
     g->h = h;
     g->inv_h = 1.0 / h;
     g->scale = 0;
@@ -276,6 +278,65 @@ static void far_scan(const Grid *g, const double *q, int64_t k, double bound2, d
     }
 }
 
+/* The queries of one cell, taken one after the other: their bounding box, and (once one of them
+ * is far) each occupied cell's distance from that box, a lower bound for all of them */
+typedef struct {
+    double lo[3], hi[3], margin;
+    double *gd; /* (n_occ) scratch; valid once `ready` */
+    int ready;
+    int64_t prev_id; /* the previous far query's nearest point (-1: none) */
+    double prev[3];
+} Group;
+
+static inline double box_gap2(const double *lo, const double *hi, double blo0, double blo1,
+                              double blo2, double h, double margin)
+{
+    const double b0[3] = {blo0 - margin, blo1 - margin, blo2 - margin};
+    double s = 0;
+    for (int a = 0; a < 3; a++) {
+        const double top = b0[a] + h + 2 * margin;
+        double d = b0[a] - hi[a];
+        const double e = lo[a] - top;
+        d = d > e ? d : e;
+        d = d > 0 ? d : 0;
+        s += d * d;
+    }
+    return s;
+}
+
+/* k = 1, far: one pass over the occupied cells, skipping those whose distance from the group's
+ * box (and then from q) exceeds the best key so far; the previous far query's nearest point
+ * goes in first, so that bar is low from the start. */
+static void far_scan_group(const Grid *g, Group *grp, const double *q, double bound2,
+                           double margin, const int64_t *o0, const int64_t *o1, double *tk,
+                           int64_t *ti, int64_t *cnt)
+{
+    const int64_t n = g->n_occ;
+    const double *lx = g->occ_lo, *ly = g->occ_lo + n, *lz = g->occ_lo + 2 * n;
+    if (!grp->ready) {
+        for (int64_t o = 0; o < n; o++)
+            grp->gd[o] = box_gap2(grp->lo, grp->hi, lx[o], ly[o], lz[o], g->h, grp->margin);
+        grp->ready = 1;
+    }
+    if (grp->prev_id >= 0) {
+        const double dx = grp->prev[0] - q[0], dy = grp->prev[1] - q[1], dz = grp->prev[2] - q[2];
+        double d = dx * dx + dy * dy;
+        d = d + dz * dz;
+        if (d <= bound2) top_insert(tk, ti, cnt, 1, d, grp->prev_id);
+    }
+    for (int64_t o = 0; o < n; o++) {
+        const double thr = *cnt == 1 && tk[0] < bound2 ? tk[0] : bound2;
+        if (grp->gd[o] * (1 - 1e-9) > thr) continue;
+        const int64_t *ijl = g->occ_ijl + 3 * o;
+        if (ijl[0] >= o0[0] && ijl[0] <= o1[0] && ijl[1] >= o0[1] && ijl[1] <= o1[1] &&
+            ijl[2] >= o0[2] && ijl[2] <= o1[2])
+            continue; /* visited by the cube */
+        if (box_gap2(q, q, lx[o], ly[o], lz[o], g->h, margin) * (1 - 1e-9) > thr) continue;
+        const int64_t c = g->occ_id[o];
+        scan(g, q, g->start[c], g->start[c + 1], 1, bound2, tk, ti, cnt);
+    }
+}
+
 /* The k nearest of q (by the tie rule) with key <= bound2 (bound2 = inf: no bound); returns how
  * many were found (k unless the bound or m cut it short). dist: scratch for far_scan.
  *
@@ -285,7 +346,7 @@ static void far_scan(const Grid *g, const double *q, int64_t k, double bound2, d
  * Otherwise R doubles and only the new cells are visited. *radius returns the k-th distance
  * found (the next query's guess). */
 static int64_t search(const Grid *g, const double *q, int64_t k, double bound2, double *radius,
-                      double *dist, double *tk, int64_t *ti)
+                      double *dist, Group *grp, double *tk, int64_t *ti)
 {
     int64_t cnt = 0;
     /* margin: cell assignment and these bounds round (relative 1e-16 of the coordinates), so
@@ -347,7 +408,15 @@ static int64_t search(const Grid *g, const double *q, int64_t k, double bound2, 
             next *= w < (double)g->dim[a] ? w : (double)g->dim[a];
         }
         if (next > 2.0 * (double)g->n_occ + 8) {
-            far_scan(g, q, k, bound2, margin, o0, o1, dist, tk, ti, &cnt);
+            if (k == 1 && grp != NULL) {
+                far_scan_group(g, grp, q, bound2, margin, o0, o1, tk, ti, &cnt);
+                if (cnt == 1) { /* the next far query of the group starts from this point */
+                    grp->prev_id = ti[0];
+                    memcpy(grp->prev, g->src + 3 * ti[0], 3 * sizeof(double));
+                }
+            } else {
+                far_scan(g, q, k, bound2, margin, o0, o1, dist, tk, ti, &cnt);
+            }
             break;
         }
         R *= 2;
@@ -409,18 +478,37 @@ static void *run_job(void *arg)
         for (int64_t e = 0; e < cells; e++) fill[e + 1] += fill[e];
         for (int64_t i = 0; i < n; i++) order[fill[qcell[i]]++] = i;
         free(fill);
-        free(qcell);
         double guess = jb->bound2 >= 0 ? sqrt(jb->bound2) : g.h;
+        Group grp;
+        grp.gd = dist;
         for (int64_t oq = 0; oq < n; oq++) {
             const int64_t i = order[oq];
             const double *q = jb->q + (c * n + i) * 3;
             int64_t *oi = jb->idx + (c * n + i) * k;
             double *ok = jb->key + (c * n + i) * k;
-            int64_t cnt = search(&g, q, k, bound2, &guess, dist, tk, ti);
+            if (oq == 0 || qcell[i] != qcell[order[oq - 1]]) { /* a new cell's queries */
+                double qs = 0;
+                for (int a = 0; a < 3; a++) grp.lo[a] = grp.hi[a] = q[a];
+                for (int64_t e = oq + 1; e < n && qcell[order[e]] == qcell[i]; e++) {
+                    const double *p = jb->q + (c * n + order[e]) * 3;
+                    for (int a = 0; a < 3; a++) {
+                        if (p[a] < grp.lo[a]) grp.lo[a] = p[a];
+                        if (p[a] > grp.hi[a]) grp.hi[a] = p[a];
+                    }
+                }
+                for (int a = 0; a < 3; a++) {
+                    if (fabs(grp.lo[a]) > qs) qs = fabs(grp.lo[a]);
+                    if (fabs(grp.hi[a]) > qs) qs = fabs(grp.hi[a]);
+                }
+                grp.margin = 1e-7 * g.h + 1e-12 * (g.scale + qs);
+                grp.ready = 0;
+                grp.prev_id = -1;
+            }
+            int64_t cnt = search(&g, q, k, bound2, &guess, dist, &grp, tk, ti);
             if (jb->bound2 >= 0) guess = sqrt(jb->bound2);
             if (jb->ball && cnt == 0) { /* empty ball: the nearest point, wherever it is */
                 double r1 = g.h;
-                search(&g, q, 1, INFINITY, &r1, dist, tk, ti);
+                search(&g, q, 1, INFINITY, &r1, dist, NULL, tk, ti);
                 cnt = 1;
             }
             for (int64_t s = 0; s < k; s++) {
@@ -437,6 +525,7 @@ static void *run_job(void *arg)
             }
         }
         free(order);
+        free(qcell);
         grid_free(&g);
     }
     free(tk);

@@ -21,7 +21,6 @@ import for the methods that do not run the network.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 try:
     from kittishape.ops import _nn_native
@@ -32,6 +31,12 @@ _MARGIN = 4  # candidates beyond k (1 for k = 1): absorb ties at the k-th key wi
 _CHUNK = 1 << 22  # float64 entries of one dense block (32 MiB): bounds the reference's memory
 _TREE_EPS = 1e-9  # relative slack between cKDTree's own float64 distances and the keys
 _NATIVE = _nn_native is not None  # tests switch the kernel off to check the fallback
+
+
+def _tree(points: np.ndarray):
+    from scipy.spatial import cKDTree  # only the fallback needs scipy (an import of ~0.2 s)
+
+    return cKDTree(points)
 
 
 def knn_np(q: np.ndarray, r: np.ndarray, k: int, bound: float | None = None, ball: bool = False,
@@ -128,7 +133,7 @@ def _candidates(q: np.ndarray, r: np.ndarray, kk: int, ub: float, dedupe: bool, 
         pts = r[i] if first is None else r[i][first]
         held[i] = len(pts)
         kq = min(kk, len(pts))
-        dd, ii = cKDTree(pts).query(q[i], kq, distance_upper_bound=ub, workers=workers)
+        dd, ii = _tree(pts).query(q[i], kq, distance_upper_bound=ub, workers=workers)
         dd, ii = dd.reshape(n, kq), ii.reshape(n, kq)
         hit = ii < len(pts)
         if first is not None:
@@ -224,7 +229,7 @@ def _nearest_rows(qf: np.ndarray, bi: np.ndarray, r: np.ndarray, workers: int = 
         sel = np.nonzero(bi == c)[0]
         first = _unique_first(r[c])
         kq = min(2, len(first))
-        dd, ii = cKDTree(r[c][first]).query(qf[sel], kq, workers=workers)
+        dd, ii = _tree(r[c][first]).query(qf[sel], kq, workers=workers)
         tree_d[sel, :kq] = dd.reshape(len(sel), kq)
         cand[sel, :kq] = first[ii.reshape(len(sel), kq)]
         held[sel] = len(first)

@@ -1,0 +1,128 @@
+"""The streaming pipeline (issue 7 B): reading, cropping and writing on helper threads give the
+serial run's outputs byte for byte; the tables from the figures kept on the records equal the
+ones recomputed from the PLYs; the per-scan crop index finds the same points."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from cli.main import cli
+from kittishape.consistency import consistency_table
+from kittishape.fidelity import fidelity_table
+from kittishape.formats.kitti import TrackRow
+from kittishape.frames import CropConfig, ScanIndex, crop_box, normalise_frame
+from kittishape.model.io import save_weights
+from kittishape.model.network import TemporalCompletionNet
+from kittishape.pipeline import CompletionPipeline
+from tests.conftest import make_sequence
+
+
+@pytest.fixture(scope="module")
+def stream_root(tmp_path_factory) -> Path:
+    """Sequence 0005: 4 cars ending at different frames (so tracklets finish mid-stream), 12
+    frames, one scan corrupt and one missing."""
+    from kittishape.formats.kitti import Calib
+
+    tr = np.eye(4)
+    tr[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]
+    calib = Calib(P2=np.eye(4)[:3], R_rect=np.eye(4), Tr_velo_cam=tr, Tr_imu_velo=np.eye(4))
+    root = make_sequence(tmp_path_factory.mktemp("stream") / "kitti", 5, 12, calib, cars=4,
+                         stagger=2)
+    velo = root / "training" / "velodyne" / "0005"
+    (velo / "000004.bin").write_bytes(b"\0" * 17)  # truncated: a bad scan
+    (velo / "000007.bin").unlink()  # no scan
+    return root
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory) -> Path:
+    from tests.test_temporal_pipeline import SMALL
+
+    torch.manual_seed(0)
+    p = tmp_path_factory.mktemp("w") / "small.safetensors"
+    save_weights(TemporalCompletionNet(SMALL), p, {"stage": 0})
+    return p
+
+
+def _complete(root: Path, out: Path, method: str, weights: Path, *extra) -> dict[str, bytes]:
+    args = ["complete", "--seq", "5", "--root", str(root), "--tracks", "gt", "--method", method,
+            "--out", str(out), "-q", *extra]
+    if method == "temporal":
+        args += ["--weights", str(weights), "--batch-size", "3"]
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 0, res.output
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*"))
+            if p.is_file() and p.name != "run.json"}
+
+
+@pytest.mark.parametrize("method", ["raw", "accumulate", "temporal"])
+def test_overlapped_stream_equals_the_serial_one(stream_root, weights, tmp_path, method,
+                                                 monkeypatch):
+    monkeypatch.setattr(CompletionPipeline, "OVERLAP", True)
+    overlapped = _complete(stream_root, tmp_path / "a", method, weights)
+    monkeypatch.setattr(CompletionPipeline, "OVERLAP", False)
+    serial = _complete(stream_root, tmp_path / "b", method, weights)
+    assert overlapped.keys() == serial.keys()
+    assert len([k for k in serial if k.endswith("track.json")]) == 4
+    assert [k for k in serial if overlapped[k] != serial[k]] == []
+    frames = (tmp_path / "a" / "0005" / "frames.csv").read_text()
+    assert "bad_scan" in frames and "no_scan" in frames
+
+
+def test_tables_from_the_records_equal_the_ones_from_the_plys(stream_root, weights, tmp_path):
+    out = tmp_path / "o"
+    _complete(stream_root, out, "temporal", weights)
+    seq = out / "0005"
+    records = {}
+    for tj in seq.glob("*/track.json"):
+        recs = json.loads(tj.read_text())
+        assert all("cons" in r and "fid" in r for r in recs if r["status"] == "ok")
+        records[recs[0]["tracklet"]] = recs
+    for table, name in ((consistency_table, "consistency.csv"), (fidelity_table, "fidelity.csv")):
+        from_plys = table(seq)
+        from_plys = from_plys[0] if isinstance(from_plys, tuple) else from_plys
+        assert from_plys.to_csv(index=False, float_format="%.6g") == (seq / name).read_text()
+        assert len(from_plys) > 10
+    # a record without the streamed figures (an older run's) falls back to its PLYs
+    key = sorted(records)[0]
+    for r in records[key]:
+        r.pop("cons", None)
+    mixed = consistency_table(seq, records=records)
+    assert mixed.to_csv(index=False, float_format="%.6g") == (seq / "consistency.csv").read_text()
+
+
+def test_scan_index_crops_the_same_points():
+    """The crop through the per-scan grid takes the same points, in the same order, as the crop
+    over the whole scan: boxes inside, at the edge and outside the scan, far outliers, a box
+    straddling cell borders."""
+    from kittishape.formats.kitti import Calib
+
+    rng = np.random.default_rng(0)
+    scan = np.concatenate([rng.uniform(-40, 40, (20000, 3)), rng.normal(0, 3, (5000, 3)),
+                           [[9000, -9000, 1], [-9999, 5, 0], [4.0, 4.0, 0.5], [8.0, 0, 0]]]
+                          ).astype(np.float32)
+    calib = Calib(P2=np.eye(4)[:3], R_rect=np.eye(4), Tr_velo_cam=np.eye(4),
+                  Tr_imu_velo=np.eye(4))
+    index = ScanIndex(scan)
+    cfg = CropConfig(ground=0.0)
+    # camera = velodyne here: x, y (down), z; boxes by their bottom centre
+    spots = [(0, 0), (4.0, 4.0), (39.5, -39.5), (60, 0), (8.0, 0.0), (-12, 7.9), (9000, -9000),
+             *rng.uniform(-45, 45, (40, 2))]
+    for i, (x, z) in enumerate(spots):
+        row = TrackRow(0, i, "Car", 3.0, 3.2, 4.5, float(x), 1.0, float(z),
+                       float(rng.uniform(-3, 3)))
+        want = crop_box(scan, row, calib, cfg)
+        got = crop_box(scan, row, calib, cfg, index)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+        a = normalise_frame(scan, row, calib, cfg, "t", np.random.default_rng(i))
+        b = normalise_frame(scan, row, calib, cfg, "t", np.random.default_rng(i), index)
+        assert np.array_equal(a.points, b.points) and np.array_equal(a.observed, b.observed)
+    assert sum(len(crop_box(scan, TrackRow(0, 0, "Car", 3.0, 3.2, 4.5, float(x), 1.0, float(z),
+                                           0.0), calib, cfg, index)[0]) > 0
+               for x, z in spots) > 10
