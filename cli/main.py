@@ -6,6 +6,13 @@ import os
 import sys
 from pathlib import Path
 
+# torch's OpenMP threads otherwise spin for a while after every parallel region: on a machine
+# whose cores are shared (another job, the pipeline's own helper threads) the spinning thread
+# takes the core from the one with work, and a 2-thread online step ran 3x slower than a
+# 1-thread one; passive waiting made it as fast (docs/design.md, speed). Read when torch loads,
+# so it is set before anything imports torch; a value in the environment wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import click
 
 from kittishape.errors import UserError
@@ -470,21 +477,53 @@ def evaluate(data, weights, out, shapes, draws, frames, kind, seed, quiet) -> No
 @click.option("--tracks", type=click.Path(path_type=Path), default=None,
               help="AB3DMOT results for the cropping benchmark.")
 @click.option("--batches", default="1,8,32", show_default=True)
+@click.option("--reps", type=click.IntRange(1), default=3, show_default=True,
+              help="Timed online steps per batch size (the median counts).")
 @click.option("--model/--no-model", default=True, show_default=True,
               help="Benchmark the network (--no-model: only reading + cropping).")
-def benchmark(weights, preset, root, seq, tracks, batches, model) -> None:
-    """Print ms/object (fp32, bf16; batch 1, 8, 32), FLOPs, the FLOP floor, and with --root the
-    reading + cropping time per scan."""
+@click.option("--end-to-end/--no-end-to-end", "e2e", default=True, show_default=True,
+              help="Time `kittishape complete` on a dense simulated sequence made for it.")
+@click.option("--e2e-frames", type=click.IntRange(1), default=30, show_default=True)
+@click.option("--e2e-cars", type=click.IntRange(1), default=24, show_default=True)
+@click.option("--e2e-methods", default="temporal,accumulate,raw", show_default=True)
+def benchmark(weights, preset, root, seq, tracks, batches, reps, model, e2e, e2e_frames,
+              e2e_cars, e2e_methods) -> None:
+    """Print ms/object (fp32, and bf16 where it is fast; batch 1, 8, 32), FLOPs, the FLOP floor,
+    bf16's accuracy cost, the whole pipeline's throughput on a simulated sequence (boxes/s,
+    frames/s, ratio to the 10 Hz sensor, peak memory) and with --root the reading + cropping
+    time per scan."""
     import pandas as pd
+    import torch
 
-    from kittishape.bench import bench_crop, bench_model
+    from kittishape.bench import bench_crop, bench_end_to_end, bench_model, bf16_is_fast
 
+    def table(rows):
+        return pd.DataFrame(rows).to_string(index=False, float_format=lambda v: f"{v:.2f}")
+
+    fast = bf16_is_fast()
+    click.echo(f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
+               f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '')}, bf16 "
+               f"{'fast (AMX / AVX512-BF16)' if fast else 'slow here: fp32 only'}")
+    torch_net = _load_net(weights, preset) if model or (e2e and preset) else None
     if model:
-        torch_net = _load_net(weights, preset)
         counts = torch_net.parameter_count()
         click.echo("parameters: " + ", ".join(f"{k} {v:,}" for k, v in counts.items()))
-        rows = bench_model(torch_net, tuple(int(b) for b in batches.split(",")))
-        click.echo(pd.DataFrame(rows).to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+        rows = bench_model(torch_net, tuple(int(b) for b in batches.split(",")), reps, fast)
+        click.echo(table(rows))
+        click.echo("x_floor: ms per object over the FLOP floor; max_diff_vs_fp32: max output "
+                   "coordinate difference to fp32 (normalised units), cd_vs_fp32_x1e4: Chamfer "
+                   "distance x1e4 to the fp32 output, both on the fixed input")
+    if e2e:
+        methods = tuple(m.strip() for m in e2e_methods.split(",") if m.strip())
+        rows, facts = bench_end_to_end(torch_net if preset else None, weights, methods,
+                                       e2e_frames, e2e_cars,
+                                       precisions=("fp32", "bf16") if fast else ("fp32",))
+        click.echo(f"end to end: kittishape complete on a simulated sequence of "
+                   f"{facts['frames']} frames, {facts['cars']} cars (seed {facts['seed']}), "
+                   "one process per run")
+        click.echo(table(rows))
+        click.echo(f"x_sensor: frames/s over the {10:.0f} Hz sensor; pipeline_share: (total - "
+                   "network) / network for temporal")
     if root is not None:
         r = bench_crop(root, seq, tracks if tracks else root / "training" / "tracker" / "data_0")
         click.echo(f"read + crop: {r['read_crop_ms_per_scan']:.1f} ms/scan (read "

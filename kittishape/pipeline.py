@@ -296,6 +296,16 @@ class CompletionPipeline:
                   for n in ("read", "write", *(f"figures{i}" for i in range(n_fig)))]
                  if self.overlap else [_Inline() for _ in range(2 + n_fig)])
         reader, writer, fig_pools = pools[0], pools[1], pools[2:]
+        # a network's batches of one frame side by side, one torch thread each: no thread
+        # barriers inside the ops (whose waits cost the most on a shared machine)
+        steppers = None
+        if self.overlap and getattr(method, "concurrent_steps", False):
+            import torch
+
+            n = torch.get_num_threads()
+            if n > 1:
+                steppers = ThreadPoolExecutor(n, thread_name_prefix="kittishape-step")
+                pools.append(steppers)
         # a tracklet's figures (its PLYs' consistency pairs, fidelity, CD to truth, then its
         # track.json) on one of the figure threads, in frame order
         shard = {t.key: fig_pools[i % n_fig] for i, t in enumerate(tracklets)}
@@ -312,7 +322,7 @@ class CompletionPipeline:
                     if i + 1 < len(frames_sorted):
                         nxt = frames_sorted[i + 1]
                         ahead = reader.submit(self._read_crop, nxt, by_frame[nxt], records)
-                    done = self._complete(ready, states)
+                    done = self._complete(ready, states, steppers)
                     stats.frames_completed += len(done)
                     stats.bad_scans += bad
                     writes.append(writer.submit(self._write_frame, done, records, gt, ego,
@@ -526,17 +536,25 @@ class CompletionPipeline:
         self.timings["crop_s"] += time.perf_counter() - t
         return ready, 0
 
-    def _complete(self, ready: list[tuple[Tracklet, NormalisedFrame]], states: dict
-                  ) -> list[tuple[Tracklet, NormalisedFrame, Completion]]:
-        """Run the method on one frame's crops, in batches of ``batch_size``."""
-        out = []
-        for i in range(0, len(ready), self.cfg.batch_size):
-            chunk = ready[i : i + self.cfg.batch_size]
-            t = time.perf_counter()
-            comps = self.method.step([states[tl.key] for tl, _ in chunk], [nf for _, nf in chunk])
-            self.timings["method_s"] += time.perf_counter() - t
-            out += [(tl, nf, comp) for (tl, nf), comp in zip(chunk, comps)]
-        return out
+    def _complete(self, ready: list[tuple[Tracklet, NormalisedFrame]], states: dict,
+                  steppers=None) -> list[tuple[Tracklet, NormalisedFrame, Completion]]:
+        """Run the method on one frame's crops, in batches of ``batch_size``.
+
+        ``steppers``: a pool of single-threaded workers (see :meth:`stream`); a frame of several
+        batches runs them there side by side, a one-batch frame here on the torch threads."""
+        chunks = [ready[i : i + self.cfg.batch_size]
+                  for i in range(0, len(ready), self.cfg.batch_size)]
+        t = time.perf_counter()
+        if steppers is not None and len(chunks) > 1:
+            jobs = [steppers.submit(_step_one_thread, self.method,
+                                    [states[tl.key] for tl, _ in c], [nf for _, nf in c])
+                    for c in chunks]
+            comps = [j.result() for j in jobs]
+        else:
+            comps = [self.method.step([states[tl.key] for tl, _ in c], [nf for _, nf in c])
+                     for c in chunks]
+        self.timings["method_s"] += time.perf_counter() - t
+        return [(tl, nf, comp) for c, cs in zip(chunks, comps) for (tl, nf), comp in zip(c, cs)]
 
     def _write_frame(self, done: list[tuple[Tracklet, NormalisedFrame, Completion]],
                      records: dict, gt: dict, ego: np.ndarray | None, figures: dict,
@@ -656,6 +674,16 @@ class CompletionPipeline:
             lines.append(format_track_line(row, with_score=True))
         atomic_write_text(self.out_dir / "refined_tracks.txt", "\n".join(lines) + "\n")
         return df
+
+
+def _step_one_thread(method: CompletionMethod, states: list, frames: list) -> list[Completion]:
+    """``method.step`` on a worker thread limited to one torch thread (the setting is per
+    thread: the caller's is left alone)."""
+    import torch
+
+    if torch.get_num_threads() != 1:
+        torch.set_num_threads(1)
+    return method.step(states, frames)
 
 
 class _Inline:
