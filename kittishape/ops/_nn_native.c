@@ -52,12 +52,14 @@ typedef struct {
     double *occ_lo; /* (3, n_occ) */
 } Grid;
 
+/* floor((v - lo) / h) clamped to the grid; t >= 0 here, so truncation is the floor (no libm
+ * floor(), a library call on the x86-64 baseline) */
 static inline int64_t cell_of(const Grid *g, int a, double v)
 {
-    double c = floor((v - g->lo[a]) * g->inv_h);
-    if (!(c >= 0)) return 0; /* also NaN */
-    if (c >= (double)g->dim[a]) return g->dim[a] - 1;
-    return (int64_t)c;
+    const double t = (v - g->lo[a]) * g->inv_h;
+    if (!(t >= 0)) return 0; /* also NaN */
+    if (t >= (double)g->dim[a]) return g->dim[a] - 1;
+    return (int64_t)t;
 }
 
 /* Cell size: a few points per occupied cell if the cloud is a surface (car crops are), at least
@@ -361,7 +363,14 @@ static int64_t search(const Grid *g, const double *q, int64_t k, double bound2, 
     double R = *radius;
     if (!(R > 0) || R > GUESS_MAX * g->h) R = GUESS_MAX * g->h;
     if (R > rb + 2 * margin) R = rb + 2 * margin;
-    int64_t o0[3] = {1, 1, 1}, o1[3] = {0, 0, 0}; /* visited box (empty) */
+    /* the query's own cell first (its points are the likely neighbours, so the k-th key, and
+     * with it the pruning below, is tight early); it starts the visited box */
+    int64_t o0[3], o1[3];
+    for (int a = 0; a < 3; a++) o0[a] = o1[a] = cell_of(g, a, q[a]);
+    {
+        const int64_t own = (o0[0] * g->dim[1] + o0[1]) * g->dim[2] + o0[2];
+        scan(g, q, g->start[own], g->start[own + 1], k, bound2, tk, ti, &cnt);
+    }
     for (;;) {
         int64_t a0[3], a1[3];
         int whole = 1;
@@ -372,20 +381,43 @@ static int64_t search(const Grid *g, const double *q, int64_t k, double bound2, 
         }
         for (int64_t i = a0[0]; i <= a1[0]; i++) {
             const int in_i = i >= o0[0] && i <= o1[0];
+            const double xlo = g->lo[0] + (double)i * g->h - margin;
+            double gx = xlo - q[0];
+            if (q[0] - (xlo + g->h + 2 * margin) > gx) gx = q[0] - (xlo + g->h + 2 * margin);
+            gx = gx > 0 ? gx * gx : 0;
             for (int64_t j = a0[1]; j <= a1[1]; j++) {
+                /* skip the row, or trim it, by its cells' distance from q: once k points are
+                 * in hand, cells that cannot beat the k-th key are left out (for good: the key
+                 * only falls) */
+                const double thr = cnt == k && tk[k - 1] < bound2 ? tk[k - 1] : bound2;
+                const double ylo = g->lo[1] + (double)j * g->h - margin;
+                double gy = ylo - q[1];
+                if (q[1] - (ylo + g->h + 2 * margin) > gy) gy = q[1] - (ylo + g->h + 2 * margin);
+                const double gij = gx + (gy > 0 ? gy * gy : 0);
+                if (gij * (1 - 1e-9) > thr) continue;
+                int64_t l0 = a0[2], l1 = a1[2];
+                if (thr < INFINITY) {
+                    const double rz = sqrt(thr - gij > 0 ? thr - gij : 0) * (1 + 1e-9) + margin;
+                    const int64_t z0 = cell_of(g, 2, q[2] - rz), z1 = cell_of(g, 2, q[2] + rz);
+                    if (z0 > l0) l0 = z0;
+                    if (z1 < l1) l1 = z1;
+                    if (l0 > l1) continue;
+                }
                 const int64_t row = (i * g->dim[1] + j) * g->dim[2];
                 /* the cells of a row are contiguous in the sorted points: one or two spans
                  * (around the part visited already) */
                 if (in_i && j >= o0[1] && j <= o1[1]) {
-                    if (a0[2] < o0[2])
-                        scan(g, q, g->start[row + a0[2]], g->start[row + o0[2]], k, bound2, tk,
+                    const int64_t v1 = o0[2] - 1 < l1 ? o0[2] - 1 : l1;
+                    const int64_t v0 = o1[2] + 1 > l0 ? o1[2] + 1 : l0;
+                    if (l0 <= v1)
+                        scan(g, q, g->start[row + l0], g->start[row + v1 + 1], k, bound2, tk,
                              ti, &cnt);
-                    if (o1[2] < a1[2])
-                        scan(g, q, g->start[row + o1[2] + 1], g->start[row + a1[2] + 1], k,
-                             bound2, tk, ti, &cnt);
+                    if (v0 <= l1)
+                        scan(g, q, g->start[row + v0], g->start[row + l1 + 1], k, bound2, tk,
+                             ti, &cnt);
                 } else {
-                    scan(g, q, g->start[row + a0[2]], g->start[row + a1[2] + 1], k, bound2, tk,
-                         ti, &cnt);
+                    scan(g, q, g->start[row + l0], g->start[row + l1 + 1], k, bound2, tk, ti,
+                         &cnt);
                 }
             }
         }
@@ -404,7 +436,8 @@ static int64_t search(const Grid *g, const double *q, int64_t k, double bound2, 
          * nearest unvisited one is farther than the k-th key) */
         double next = 1;
         for (int a = 0; a < 3; a++) {
-            const double w = floor(4 * R * g->inv_h) + 2;
+            const double f = 4 * R * g->inv_h;
+            const double w = (f < 1e9 ? (double)(int64_t)f : 1e9) + 2;
             next *= w < (double)g->dim[a] ? w : (double)g->dim[a];
         }
         if (next > 2.0 * (double)g->n_occ + 8) {
