@@ -308,6 +308,13 @@ def test_fps_kernel_equals_numpy(name, start):
                        torch.from_numpy(ref))
 
 
+def test_fps_kernel_threads_change_nothing():
+    p = np.concatenate([FPS_CLOUDS["car"], FPS_CLOUDS["lifted 300"], FPS_CLOUDS["random"]])
+    one = _fps_c(p, 700, 3, threads=1)
+    for t in (2, 3, 16, 64):
+        assert np.array_equal(_fps_c(p, 700, 3, threads=t), one)
+
+
 @pytest.mark.parametrize("name", ["random", "lifted 300", "grid (exact ties)"])
 def test_fps_torch_equals_numpy(name):
     p = FPS_CLOUDS[name][:, :600]

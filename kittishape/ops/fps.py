@@ -58,8 +58,10 @@ def furthest_point_sample(points: torch.Tensor, k: int, start: int = 0) -> torch
                    np.float32)
     if not np.isfinite(p).all():  # NaN would make the argmax rules disagree
         raise ValueError("furthest_point_sample: points must be finite")
-    fn = _fps_c if _fps_native is not None else _fps_numpy
-    return torch.from_numpy(fn(p, k, start))
+    if _fps_native is None:
+        return torch.from_numpy(_fps_numpy(p, k, start))
+    # the clouds over the torch thread count (with passive OpenMP waits, an idle core is free)
+    return torch.from_numpy(_fps_c(p, k, start, max(1, torch.get_num_threads())))
 
 
 def _check_fps(points: torch.Tensor, k: int, start: int) -> None:
@@ -81,13 +83,13 @@ def _soa(points: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(points.transpose(0, 2, 1), dtype=np.float32)
 
 
-def _fps_c(points: np.ndarray, k: int, start: int) -> np.ndarray:
-    """(B, N, 3) float32 → (B, k) int64 with the C kernel, one cloud after the other (splitting
-    the batch over two threads was slower on the shared 2-core machine)."""
+def _fps_c(points: np.ndarray, k: int, start: int, threads: int = 1) -> np.ndarray:
+    """(B, N, 3) float32 → (B, k) int64 with the C kernel; ``threads`` > 1 splits the clouds
+    over threads (same indices)."""
     p = _soa(points)
     b, _, n = p.shape
     idx = np.empty((b, k), np.int64)
-    _fps_native.fps(p, b, n, k, start, idx)
+    _fps_native.fps(p, b, n, k, start, idx, int(threads))
     return idx
 
 
