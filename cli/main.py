@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 
 from kittishape.errors import UserError
+from kittishape.methods import METHODS
 
 
 class _Group(click.Group):
@@ -58,8 +59,8 @@ def cli() -> None:
                    "'gt' for label_02 [default: <root>/<split>/tracker/data_0].")
 @click.option("--out", type=click.Path(path_type=Path), default=None,
               help="Results folder [default: results/<method>].")
-@click.option("--method", type=click.Choice(["temporal", "accumulate", "raw"]),
-              default="temporal", show_default=True)
+@click.option("--method", type=click.Choice(sorted(METHODS)), default="temporal",
+              show_default=True, help="Completion method (kittishape.methods.METHODS).")
 @click.option("--weights", type=click.Path(path_type=Path), default=None,
               help="Network weights (.safetensors) [default: the shipped weights].")
 @click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True,
@@ -279,34 +280,104 @@ def train(stage, data, run_dir, steps, batch_size, lr, preset, kind, init, devic
     click.echo(f"stage {stage} weights -> {out}")
 
 
+def _csv_choice(allowed):
+    """A click callback for comma-separated values from ``allowed`` (order kept, no repeats)."""
+    def parse(_ctx, _param, value: str) -> tuple[str, ...]:
+        items = [v.strip() for v in value.split(",") if v.strip()]
+        bad = [v for v in items if v not in allowed]
+        if bad or not items:
+            raise click.BadParameter(f"expected a comma-separated list of {', '.join(allowed)}")
+        return tuple(dict.fromkeys(items))
+    return parse
+
+
 @cli.command()
 @click.option("--data", type=click.Path(path_type=Path), default=Path("data_cache/simcars"),
-              show_default=True)
+              show_default=True, help="make-data folder; its test split is evaluated.")
 @click.option("--weights", type=click.Path(path_type=Path), default=None,
-              help="[default: the shipped weights]")
+              help="Network weights [default: the shipped weights].")
+@click.option("--template", type=click.Path(path_type=Path), default=None,
+              help="Template file for the template method [default: weights/template.npz].")
 @click.option("--out", type=click.Path(path_type=Path), default=Path("results/evaluate"),
               show_default=True, help="Folder for the CSV tables and the PNG plot.")
-@click.option("--shapes", type=click.IntRange(1), default=64, show_default=True,
-              help="Held-out test shapes used.")
+@click.option("--shapes", type=click.IntRange(0), default=64, show_default=True,
+              help="Held-out procedural test shapes used (0: none).")
+@click.option("--meshes", type=click.Path(path_type=Path), default=None,
+              help="Folder of real car meshes (*.obj) to scan and evaluate too "
+                   "(e.g. ../shared/data/meshes).")
 @click.option("--draws", type=click.IntRange(1), default=10, show_default=True,
-              help="Disturbance draws averaged (the paper: 10).")
+              help="Draws averaged (pose errors; for meshes also dims and trajectory).")
 @click.option("--frames", type=click.IntRange(1, 16), default=10, show_default=True)
+@click.option("--error", "errors", default="kitti,paper", show_default=True,
+              callback=_csv_choice(("none", "kitti", "paper")),
+              help="Pose-error models of the decomposed tables (comma-separated).")
+@click.option("--method", "methods", default=",".join(METHODS), show_default=True,
+              callback=_csv_choice(tuple(METHODS)), help="Methods compared (comma-separated).")
+@click.option("--ablations/--no-ablations", default=True, show_default=True,
+              help="The paper's tables (ablations, alignment, input counts).")
+@click.option("--real-root", type=click.Path(path_type=Path), default=None,
+              help="Real KITTI tracking root: refined boxes vs label_02 (e.g. "
+                   "../shared/data/kitti/tracking).")
+@click.option("--real-tracks", default=None,
+              help="Tracker output for --real-root (an AB3DMOT data_0 folder or file).")
+@click.option("--real-seq", type=int, default=12, show_default=True)
 @click.option("--kind", type=click.Choice(["lidar", "depth"]), default="lidar",
-              show_default=True)
+              show_default=True, help="Partial views of the procedural cars.")
+@click.option("--batch-size", type=click.IntRange(1), default=32, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--quiet", "-q", is_flag=True)
-def evaluate(data, weights, out, shapes, draws, frames, kind, seed, quiet) -> None:
-    """Evaluate the network on held-out simulated cars: per-frame and temporal CD, refinement
-    and temporal ablations, alignment, input counts, and the raw / accumulate baselines."""
+@click.option("--quiet", "-q", is_flag=True, help="No progress on stderr.")
+def evaluate(data, weights, template, out, shapes, meshes, draws, frames, errors, methods,
+             ablations, real_root, real_tracks, real_seq, kind, batch_size, seed, quiet) -> None:
+    """Evaluate every method on held-out procedural cars and real meshes: the paper's tables
+    (per-frame CD, ablations, alignment, input counts), errors decomposed into shape,
+    refined-box pose and end to end under the kitti / paper pose-error models, and refined
+    boxes on real KITTI tracks against label_02."""
     from kittishape.evaluate import EvalConfig, format_tables, write_results
     from kittishape.evaluate import evaluate as run_eval
 
-    tables = run_eval(EvalConfig(data=str(data), weights=str(weights) if weights else None,
-                                 shapes=shapes, draws=draws, frames=frames, kind=kind,
-                                 seed=seed), quiet=quiet)
-    paths = write_results(tables, out)
+    cfg = EvalConfig(data=str(data), weights=str(weights) if weights else None,
+                     template=str(template) if template else None, shapes=shapes, draws=draws,
+                     frames=frames, kind=kind, batch_size=batch_size, seed=seed,
+                     methods=methods, errors=errors, meshes=str(meshes) if meshes else None,
+                     ablations=ablations, real_root=str(real_root) if real_root else None,
+                     real_tracks=real_tracks, real_seq=real_seq)
+    tables = run_eval(cfg, quiet=quiet)
+    paths = write_results(tables, out, cfg)
     click.echo(format_tables(tables))
-    click.echo(f"tables and plot -> {paths[0].parent}")
+    click.echo(f"tables -> {paths[0].parent}")
+
+
+@cli.command("make-template")
+@click.option("--data", type=click.Path(path_type=Path), default=Path("data_cache/simcars"),
+              show_default=True, help="make-data folder; its train split is used.")
+@click.option("--out", type=click.Path(path_type=Path), default=None,
+              help="Template file [default: weights/template.npz, what --method template "
+                   "loads].")
+@click.option("--shapes", type=click.IntRange(2), default=256, show_default=True,
+              help="Training shapes drawn (seeded) as medoid candidates.")
+@click.option("--points", "n_select", type=click.IntRange(16), default=512, show_default=True,
+              help="Points per shape for the pairwise Chamfer distances.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--quiet", "-q", is_flag=True)
+def make_template(data, out, shapes, n_select, seed, quiet) -> None:
+    """Make the template car: the CD-medoid of a seeded subset of the training shapes, in
+    unit-box coordinates (re-run it after regenerating the training data)."""
+    from kittishape.methods.template import build_template, default_template, save_template
+
+    out = out or default_template()
+    with click.progressbar(length=max(shapes - 1, 1), label="pairwise CD", file=sys.stderr,
+                           hidden=quiet) as bar:
+        done = [0]
+
+        def progress(i: int) -> None:
+            bar.update(i - done[0])
+            done[0] = i
+
+        points, info = build_template(data, shapes, seed, n_select, progress=progress)
+    save_template(out, points, info)
+    click.echo(f"medoid of {info['n_candidates']} training shapes: seed {info['medoid_seed']}, "
+               f"mean CD to the others {info['mean_cd_to_others_x1e4']:.2f} x1e4 "
+               f"(all pairs {info['mean_cd_all_pairs_x1e4']:.2f}) -> {out}")
 
 
 @cli.command()

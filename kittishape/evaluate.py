@@ -1,13 +1,17 @@
-"""Evaluation on held-out simulated shapes, each figure averaged over draws of the disturbance.
+"""Evaluation on held-out simulated cars and real meshes, each figure averaged over draws.
 
 Tables (CD ×10⁴ in the normalised canonical frame unless said):
 
 - ``frames``: CD at frames 1..F for ``temporal``, ``no_temporal`` (memory and window off),
-  ``no_refine`` (stage 1 output P_in), ``accumulate`` and ``raw``; disturbed input
+  ``no_refine`` (stage 1 output P_in) and every other method of the run; paper disturbance
   (Tables V, VII), and ``temporal`` on undisturbed input;
 - ``alignment``: CD and EMD of P_align⁰ vs the ground-truth-aligned input, and of the unaligned
   input (Table VI); plus the rotation error of the T-Net in degrees;
-- ``inputs``: CD at frames 1..5 for 2048 / 1024 / 512 / 256 distinct input points (Table IX).
+- ``inputs``: CD at frames 1..5 for 2048 / 1024 / 512 / 256 distinct input points (Table IX);
+- ``errors_*`` (:mod:`kittishape.eval_errors`): shape CD, refined-box pose (centre, yaw,
+  rotation) and end-to-end CD for every method, per car set (procedural test cars, real meshes)
+  and pose-error model (``kitti``, ``paper``), frames 1..F;
+- ``real_pose`` (:mod:`kittishape.eval_real`): refined boxes on real KITTI tracks vs label_02.
 
 Ablations, undisturbed input and input counts run over ``ablation_frames`` (5, as the paper's
 Tables VII and IX); the main temporal and baseline runs over ``frames`` (10, Table V).
@@ -17,6 +21,7 @@ from __future__ import annotations
 
 import sys
 import time
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,8 +30,20 @@ import pandas as pd
 import torch
 
 from kittishape.datasets.simcars import SimCarsDataset
-from kittishape.frames import resample
+from kittishape.eval_errors import (
+    METRICS,
+    decomposed_tables,
+    evaluate_cars,
+    frames_of,
+    mesh_cars,
+    per_car_table,
+    procedural_cars,
+    run_online,
+)
+from kittishape.eval_real import real_pose_table
+from kittishape.frames import CropConfig
 from kittishape.loss.emd import emd_corresponding
+from kittishape.methods import METHODS, CompletionMethod, make_method
 from kittishape.methods.temporal import TemporalMethod
 from kittishape.model.network import TrackState
 from kittishape.ops.chamfer import chamfer_distance
@@ -35,9 +52,12 @@ from kittishape.ops.rotation6d import rotation_angle_deg
 
 @dataclass
 class EvalConfig:
+    """What ``kittishape evaluate`` runs (see the module docstring for the tables)."""
+
     data: str
     weights: str | None = None
-    shapes: int = 64
+    template: str | None = None  # None: weights/template.npz
+    shapes: int = 64  # procedural test cars (0: none)
     draws: int = 10
     frames: int = 10
     kind: str = "lidar"
@@ -45,6 +65,14 @@ class EvalConfig:
     seed: int = 0
     inputs: tuple[int, ...] = (2048, 1024, 512, 256)
     ablation_frames: int = 5  # ablations, undisturbed input and input counts (Tables VII, IX)
+    methods: tuple[str, ...] = tuple(METHODS)
+    errors: tuple[str, ...] = ("kitti", "paper")  # pose-error models of the errors_* tables
+    meshes: str | None = None  # folder of real car meshes (*.obj)
+    ablations: bool = True  # the frames / alignment / inputs tables
+    real_root: str | None = None  # KITTI tracking root for the real_pose table
+    real_tracks: str | None = None
+    real_seq: int = 12
+    real_frames: tuple[int, int] | None = None
 
 
 def _cd(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
@@ -79,34 +107,24 @@ def _run_network(method: TemporalMethod, ds: SimCarsDataset, items: list[int], n
     return cds, {k: float(np.mean(v)) for k, v in align.items()}
 
 
-def _run_baseline(name: str, ds: SimCarsDataset, items: list[int], n_frames: int, seed: int
-                  ) -> np.ndarray:
+def _run_baseline(method: CompletionMethod, ds: SimCarsDataset, items: list[int],
+                  n_frames: int, seed: int, bs: int) -> np.ndarray:
+    """Per-frame shape CD of any registry method on the dataset's observations (online)."""
+    obs = [ds.observation(i) for i in items]
+    frames = [frames_of(ob, f"test/{i}", i)[:n_frames] for i, ob in zip(items, obs)]
     cds = np.zeros((len(items), n_frames))
-    for j, i in enumerate(items):
-        b = ds[i]
-        rng = np.random.default_rng([seed, i])
-        fused = []
-        for t in range(n_frames):
-            p = b["partial"][t].numpy()
-            if name == "raw":
-                out = p
-            else:  # accumulate: every disturbed frame so far, stacked (the tracker frames)
-                fused.append(np.unique(p, axis=0))
-                out = resample(np.concatenate(fused), 2048, rng)
-            cds[j, t] = _cd(torch.as_tensor(out)[None], b["gt"][None])[0]
+    seeds = [int(zlib.crc32(f"{seed}/{i}".encode())) for i in items]
+    for t, idx, comps in run_online(method, frames, seeds, bs):
+        out = torch.as_tensor(np.stack([c.points for c in comps]))
+        gt = torch.as_tensor(np.stack([obs[k].gt for k in idx]))
+        cds[idx, t] = _cd(out, gt)
     return cds
 
 
-def evaluate(cfg: EvalConfig, quiet: bool = False) -> dict[str, pd.DataFrame]:
-    """Run every table (see module docstring); returns them as data frames."""
-    torch.set_grad_enabled(False)
-    method = TemporalMethod.from_weights(Path(cfg.weights) if cfg.weights else None)
-    t0 = time.perf_counter()
-
-    def note(msg: str) -> None:
-        if not quiet:
-            print(f"[{time.perf_counter() - t0:6.0f} s] {msg}", file=sys.stderr)
-
+def _ablation_tables(cfg: EvalConfig, method: TemporalMethod,
+                     baselines: dict[str, CompletionMethod], note) -> dict[str, pd.DataFrame]:
+    """The paper's tables on procedural test cars (paper disturbance): frames, alignment,
+    inputs and their long form ``raw``."""
     n_pts = method.net.cfg.n_points
     rows, align_rows, input_rows = [], [], []
     for d in range(cfg.draws):
@@ -123,8 +141,8 @@ def evaluate(cfg: EvalConfig, quiet: bool = False) -> dict[str, pd.DataFrame]:
                       "cd_x1e4": float(cds[:, t].mean())} for t in range(n_fr)]
             if name == "temporal":
                 align_rows.append({"draw": d, **al})
-        for name in ("accumulate", "raw"):
-            cds = _run_baseline(name, ds, items, cfg.frames, cfg.seed + d)
+        for name, base in baselines.items():
+            cds = _run_baseline(base, ds, items, cfg.frames, cfg.seed + d, cfg.batch_size)
             rows += [{"draw": d, "method": name, "input": "disturbed", "frame": t + 1,
                       "cd_x1e4": float(cds[:, t].mean())} for t in range(cfg.frames)]
         clean = SimCarsDataset(Path(cfg.data), "test", n_frames=cfg.frames, n_points=n_pts,
@@ -140,16 +158,89 @@ def evaluate(cfg: EvalConfig, quiet: bool = False) -> dict[str, pd.DataFrame]:
             cds, _ = _run_network(method, sub, items, n_abl, True, True, cfg.batch_size)
             input_rows += [{"draw": d, "n_input": n_in, "frame": t + 1,
                             "cd_x1e4": float(cds[:, t].mean())} for t in range(n_abl)]
-        note(f"draw {d + 1}/{cfg.draws} done")
+        note(f"ablations: draw {d + 1}/{cfg.draws} done")
     frames = pd.DataFrame(rows)
-    table_frames = frames.groupby(["method", "input", "frame"]).cd_x1e4.mean().unstack("frame")
+    table_frames = frames.groupby(["method", "input", "frame"], sort=False).cd_x1e4.mean(
+        ).unstack("frame")
     align = pd.DataFrame(align_rows).drop(columns="draw").mean().to_frame("mean").T
     inputs = pd.DataFrame(input_rows).groupby(["n_input", "frame"]).cd_x1e4.mean().unstack()
     return {"frames": table_frames, "alignment": align, "inputs": inputs, "raw": frames}
 
 
-def write_results(tables: dict[str, pd.DataFrame], out: Path) -> list[Path]:
-    """CSV per table and a PNG plot of CD over frames."""
+def _error_tables(cfg: EvalConfig, methods: dict[str, CompletionMethod], n_points: int,
+                  note) -> dict[str, pd.DataFrame]:
+    """The decomposed errors (:mod:`kittishape.eval_errors`) of every method."""
+    proc = []
+    if cfg.shapes > 0:
+        proc = procedural_cars(Path(cfg.data), cfg.shapes, cfg.frames, cfg.kind, note=note)
+        note(f"errors: {len(proc)} procedural test car(s) loaded")
+    recs: list[dict] = []
+    for d in range(cfg.draws):
+        cars = list(proc)
+        if cfg.meshes:
+            cars += mesh_cars(Path(cfg.meshes), d, cfg.frames, cfg.seed)
+            note(f"errors: draw {d + 1}: {len(cars) - len(proc)} mesh(es) scaled and scanned")
+        for model in cfg.errors:
+            recs += evaluate_cars(methods, cars, model, d, n_points, cfg.batch_size, cfg.seed)
+            note(f"errors: draw {d + 1}/{cfg.draws}, {model} error model done")
+    records = pd.DataFrame(recs)
+    out = {f"errors_{k}": v for k, v in decomposed_tables(records, list(methods)).items()}
+    out["errors_per_car"] = per_car_table(records, list(methods))
+    out["errors_records"] = records
+    return out
+
+
+def evaluate(cfg: EvalConfig, quiet: bool = False) -> dict[str, pd.DataFrame]:
+    """Run every table the config asks for (see module docstring); returns them as data frames.
+
+    Progress goes to stderr unless ``quiet``.
+    """
+    from kittishape.errors import UserError
+
+    unknown = [m for m in cfg.methods if m not in METHODS]
+    if unknown:
+        raise UserError(f"unknown method(s) {', '.join(unknown)} (choose from "
+                        f"{', '.join(sorted(METHODS))})")
+    if cfg.shapes <= 0 and not cfg.meshes and not cfg.real_root:
+        raise UserError("nothing to evaluate: --shapes 0 and no --meshes or --real-root")
+    if cfg.real_root and not cfg.real_tracks:
+        raise UserError("--real-root needs --real-tracks (the tracker output to refine)")
+    torch.set_grad_enabled(False)
+    t0 = time.perf_counter()
+
+    def note(msg: str) -> None:
+        if not quiet:
+            print(f"[{time.perf_counter() - t0:6.0f} s] {msg}", file=sys.stderr)
+
+    weights = Path(cfg.weights) if cfg.weights else None
+    template = Path(cfg.template) if cfg.template else None
+    methods = {name: make_method(name, weights=weights, template=template)
+               for name in cfg.methods}
+    net = methods.get("temporal")
+    if net is None and cfg.ablations and cfg.shapes > 0:
+        net = TemporalMethod.from_weights(weights)
+    n_points = net.net.cfg.n_points if isinstance(net, TemporalMethod) else CropConfig().n_points
+    tables: dict[str, pd.DataFrame] = {}
+    if cfg.ablations and cfg.shapes > 0:
+        tables.update(_ablation_tables(cfg, net, {k: m for k, m in methods.items()
+                                                  if k != "temporal"}, note))
+    if cfg.errors and (cfg.shapes > 0 or cfg.meshes):
+        tables.update(_error_tables(cfg, methods, n_points, note))
+    if cfg.real_root:
+        tables["real_pose"] = real_pose_table(Path(cfg.real_root), cfg.real_tracks, methods,
+                                              cfg.real_seq, cfg.real_frames, cfg.seed,
+                                              note=note)
+    note("done")
+    return tables
+
+
+def write_results(tables: dict[str, pd.DataFrame], out: Path, cfg: EvalConfig | None = None
+                  ) -> list[Path]:
+    """CSV per table (``NAME.csv``), the run's settings (``config.json``) and, with the
+    ablations, a PNG plot of CD over frames."""
+    import json
+    from dataclasses import asdict
+
     from kittishape.formats.atomic import atomic_write_text
     from kittishape.render import line_plot, write_png
 
@@ -158,24 +249,50 @@ def write_results(tables: dict[str, pd.DataFrame], out: Path) -> list[Path]:
     paths = []
     for name, df in tables.items():
         p = out / f"{name}.csv"
-        atomic_write_text(p, df.to_csv(float_format="%.4f"))
+        long_form = name in ("raw", "errors_records")
+        atomic_write_text(p, df.to_csv(index=not long_form, float_format="%.6g"))
         paths.append(p)
-    fr = tables["frames"]
-    series = {f"{m} ({i})": fr.loc[(m, i)].dropna().to_numpy() for m, i in fr.index}
-    write_png(out / "cd_over_frames.png", line_plot(series, xlabel="frame", ylabel="CD x1e4"))
-    # the plot carries no font: its legend (colour swatches, top to bottom) is listed here
-    atomic_write_text(out / "cd_over_frames.txt", "CD x1e4 over frames; legend top to bottom:\n"
-                      + "\n".join(f"{k + 1}. {name}" for k, name in enumerate(series)) + "\n")
-    paths.append(out / "cd_over_frames.png")
+    if cfg is not None:
+        atomic_write_text(out / "config.json", json.dumps(asdict(cfg), indent=2))
+        paths.append(out / "config.json")
+    if "frames" in tables:
+        fr = tables["frames"]
+        series = {f"{m} ({i})": fr.loc[(m, i)].dropna().to_numpy() for m, i in fr.index}
+        write_png(out / "cd_over_frames.png", line_plot(series, xlabel="frame",
+                                                        ylabel="CD x1e4"))
+        # the plot carries no font: its legend (colour swatches, top to bottom) is listed here
+        atomic_write_text(out / "cd_over_frames.txt", "CD x1e4 over frames; legend top to "
+                          "bottom:\n" + "\n".join(f"{k + 1}. {name}"
+                                                  for k, name in enumerate(series)) + "\n")
+        paths.append(out / "cd_over_frames.png")
     return paths
 
 
 def format_tables(tables: dict[str, pd.DataFrame]) -> str:
+    """The tables as text (what ``kittishape evaluate`` prints)."""
     fmt = {"float_format": lambda v: f"{v:8.2f}"}
-    parts = ["Per-frame CD x1e4 (held-out simulated cars, mean over disturbance draws)",
-             tables["frames"].to_string(**fmt), "",
-             "Alignment (frame 1): CD x1e4 / EMD of P_align vs the GT-aligned input, and of the "
-             "unaligned input; T-Net rotation error (deg)",
-             tables["alignment"].to_string(**fmt), "",
-             "CD x1e4 by distinct input points (Table IX)", tables["inputs"].to_string(**fmt)]
-    return "\n".join(parts)
+    parts = []
+    if "frames" in tables:
+        parts += ["Per-frame CD x1e4 (held-out simulated cars, paper disturbance, mean over "
+                  "draws)", tables["frames"].to_string(**fmt), "",
+                  "Alignment (frame 1): CD x1e4 / EMD of P_align vs the GT-aligned input, and "
+                  "of the unaligned input; T-Net rotation error (deg)",
+                  tables["alignment"].to_string(**fmt), "",
+                  "CD x1e4 by distinct input points (Table IX)",
+                  tables["inputs"].to_string(**fmt), ""]
+    fine = {"float_format": lambda v: f"{v:7.3f}"}
+    for metric, title in METRICS.items():
+        t = tables.get(f"errors_{metric}")
+        if t is not None:
+            parts += [f"{title}, per frame, mean over cars and draws; then mean and median",
+                      t.to_string(**(fine if metric == "centre_m" else fmt)), ""]
+    if "errors_per_car" in tables:
+        t = tables["errors_per_car"]
+        if "meshes" in t.index.get_level_values("set"):
+            parts += ["End-to-end CD x1e4 per mesh (mean over frames and draws)",
+                      t.loc["meshes"].to_string(**fmt), ""]
+    if "real_pose" in tables:
+        parts += ["Real KITTI: refined boxes vs label_02 Car boxes (matched by the tracker box, "
+                  "same frame, nearest centre <= 2 m)",
+                  tables["real_pose"].to_string(float_format=lambda v: f"{v:7.3f}"), ""]
+    return "\n".join(parts).rstrip()
