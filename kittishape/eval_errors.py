@@ -194,8 +194,8 @@ def run_online(method: CompletionMethod, frames: list[list[NormalisedFrame]],
 
 
 def evaluate_cars(methods: dict[str, CompletionMethod], cars: list[EvalCar], model: str,
-                  draw: int, n_points: int, batch_size: int = 32, seed: int = 0
-                  ) -> list[dict]:
+                  draw: int, n_points: int, batch_size: int = 32, seed: int = 0,
+                  note: Callable[[str], None] | None = None) -> list[dict]:
     """Every method on every car under one error model and draw: one record per car, frame and
     method (``shape_cd``, ``e2e_cd``, ``centre_m``, ``yaw_deg``, ``rot_deg``), plus the
     ``tracker``, ``true-shape@tracker`` and ``floor`` rows."""
@@ -219,7 +219,8 @@ def evaluate_cars(methods: dict[str, CompletionMethod], cars: list[EvalCar], mod
                          "yaw_deg": r[1], "rot_deg": r[2]})
             if c.gt2 is not None:
                 gt2 = (c.gt2 / ob.scale).astype(np.float32)
-                floor = _cd_batch([gt2], [ob.gt])[0]
+                if t == 0:  # two samples of the truth: the same in every frame
+                    floor = _cd_batch([gt2], [ob.gt])[0]
                 placed = _cd_batch([gt2.astype(np.float64) * ob.diag], [truth[k][t]])[0]
                 recs.append({**base[k], "method": FLOOR, "frame": t + 1, "shape_cd": floor,
                              "e2e_cd": floor})
@@ -241,6 +242,8 @@ def evaluate_cars(methods: dict[str, CompletionMethod], cars: list[EvalCar], mod
                 recs.append({**base[k], "method": name, "frame": t + 1,
                              "shape_cd": float(shape[j]), "e2e_cd": e2e[j] / ob.diag**2,
                              "centre_m": r[0], "yaw_deg": r[1], "rot_deg": r[2]})
+        if note:
+            note(f"errors: draw {draw + 1}, {model}: {name} on {len(cars)} car(s) done")
     return recs
 
 
@@ -265,10 +268,13 @@ def decomposed_tables(records: pd.DataFrame, methods: list[str]) -> dict[str, pd
         g = df.groupby(keys)[metric]
         table["mean"] = g.mean()
         table["median"] = g.median()
-        order = []
-        for (s, e), sub in table.groupby(level=["set", "error"], sort=False):
-            names = list(sub.index.get_level_values("method"))
-            order += [(s, e, m) for m in _order(names, methods)]
+        order = []  # sets, then error models, in the order they were run; methods as registered
+        present = set(table.index.droplevel("method"))
+        for s in dict.fromkeys(records["set"]):
+            for e in dict.fromkeys(records["error"]):
+                if (s, e) in present:
+                    names = list(table.loc[(s, e)].index)
+                    order += [(s, e, m) for m in _order(names, methods)]
         out[metric] = table.loc[order]
     return out
 
@@ -276,5 +282,8 @@ def decomposed_tables(records: pd.DataFrame, methods: list[str]) -> dict[str, pd
 def per_car_table(records: pd.DataFrame, methods: list[str]) -> pd.DataFrame:
     """Mean end-to-end CD per (set, error, car) × method: which cars a method fails on."""
     df = records.dropna(subset=["e2e_cd"])
-    t = df.groupby(["set", "error", "car", "method"]).e2e_cd.mean().unstack("method")
+    t = df.groupby(["set", "error", "car", "method"], sort=False).e2e_cd.mean().unstack("method")
+    t = t.sort_index(level=["set", "error"], sort_remaining=False,
+                     key=lambda ix: ix.map({k: i for i, k in enumerate(
+                         dict.fromkeys([*records["set"], *records["error"]]))}))
     return t[_order(list(t.columns), methods)]

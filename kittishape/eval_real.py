@@ -69,14 +69,16 @@ def _errors(m: pd.DataFrame, x: str, y: str, z: str, h_col: str, ry: str) -> dic
 
 def real_pose_table(root: Path, tracks: str, methods: dict[str, CompletionMethod],
                     seq: int = 12, frames: tuple[int, int] | None = None, seed: int = 0,
-                    max_dist: float = 2.0, note=None) -> pd.DataFrame:
+                    max_dist: float = 2.0, n_points: int = 2048, note=None) -> pd.DataFrame:
     """Rows ``tracker`` and one per method: matched boxes, centre and yaw errors (mean, median).
 
     Args:
         root: KITTI tracking root (``training/velodyne/SSSS`` …, ``label_02``).
         tracks: tracker output (as ``complete --tracks``).
+        n_points: points per cropped frame (the network's input size).
     """
     from kittishape.datasets.kitti_tracking import KittiTrackingSequence
+    from kittishape.frames import CropConfig
     from kittishape.pipeline import CompletionPipeline, PipelineConfig
 
     labels = KittiTrackingSequence(Path(root), "training", seq).tracks("gt")
@@ -84,7 +86,8 @@ def real_pose_table(root: Path, tracks: str, methods: dict[str, CompletionMethod
     with tempfile.TemporaryDirectory(prefix="kittishape-real-") as tmp:
         for name, method in methods.items():
             cfg = PipelineConfig(seq=seq, root=str(root), tracks=str(tracks),
-                                 out=str(Path(tmp) / name), method=name, frames=frames, seed=seed)
+                                 out=str(Path(tmp) / name), method=name, frames=frames, seed=seed,
+                                 crop=CropConfig(n_points=n_points))
             summary = CompletionPipeline(cfg, quiet=True, method=method).run()
             m = match_to_labels(pd.read_csv(summary.out_dir / "frames.csv"), labels, max_dist)
             if m.empty:

@@ -29,6 +29,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from kittishape.datasets.meshes import mesh_files
 from kittishape.datasets.simcars import SimCarsDataset
 from kittishape.eval_errors import (
     METRICS,
@@ -181,8 +182,8 @@ def _error_tables(cfg: EvalConfig, methods: dict[str, CompletionMethod], n_point
             cars += mesh_cars(Path(cfg.meshes), d, cfg.frames, cfg.seed)
             note(f"errors: draw {d + 1}: {len(cars) - len(proc)} mesh(es) scaled and scanned")
         for model in cfg.errors:
-            recs += evaluate_cars(methods, cars, model, d, n_points, cfg.batch_size, cfg.seed)
-            note(f"errors: draw {d + 1}/{cfg.draws}, {model} error model done")
+            recs += evaluate_cars(methods, cars, model, d, n_points, cfg.batch_size, cfg.seed,
+                                  note=note)
     records = pd.DataFrame(recs)
     out = {f"errors_{k}": v for k, v in decomposed_tables(records, list(methods)).items()}
     out["errors_per_car"] = per_car_table(records, list(methods))
@@ -205,6 +206,8 @@ def evaluate(cfg: EvalConfig, quiet: bool = False) -> dict[str, pd.DataFrame]:
         raise UserError("nothing to evaluate: --shapes 0 and no --meshes or --real-root")
     if cfg.real_root and not cfg.real_tracks:
         raise UserError("--real-root needs --real-tracks (the tracker output to refine)")
+    if cfg.meshes:
+        mesh_files(Path(cfg.meshes))  # a wrong folder fails now, not after the ablations
     torch.set_grad_enabled(False)
     t0 = time.perf_counter()
 
@@ -229,7 +232,7 @@ def evaluate(cfg: EvalConfig, quiet: bool = False) -> dict[str, pd.DataFrame]:
     if cfg.real_root:
         tables["real_pose"] = real_pose_table(Path(cfg.real_root), cfg.real_tracks, methods,
                                               cfg.real_seq, cfg.real_frames, cfg.seed,
-                                              note=note)
+                                              n_points=n_points, note=note)
     note("done")
     return tables
 

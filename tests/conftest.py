@@ -64,3 +64,14 @@ def tiny_root(tmp_path: Path, tiny_calib: Calib) -> Path:
         write_velodyne(base / "velodyne" / "0003" / f"{frame:06d}.bin",
                        np.c_[pts, np.zeros(len(pts))])
     return tmp_path / "kitti"
+
+
+@pytest.fixture(scope="session")
+def sim_data(tmp_path_factory) -> Path:
+    """A tiny make-data folder: 3 training and 2 test cars (views, ground truth, dims)."""
+    from kittishape.datasets.simcars import write_split
+
+    root = tmp_path_factory.mktemp("simcars")
+    write_split(root, "train", 3)
+    write_split(root, "test", 2)
+    return root
