@@ -208,7 +208,11 @@ def evaluate(cfg: EvalConfig, quiet: bool = False) -> dict[str, pd.DataFrame]:
         raise UserError("--real-root needs --real-tracks (the tracker output to refine)")
     if cfg.meshes:
         mesh_files(Path(cfg.meshes))  # a wrong folder fails now, not after the ablations
-    torch.set_grad_enabled(False)
+    with torch.no_grad():  # not set_grad_enabled(False): that would outlive the call
+        return _evaluate(cfg, quiet)
+
+
+def _evaluate(cfg: EvalConfig, quiet: bool) -> dict[str, pd.DataFrame]:
     t0 = time.perf_counter()
 
     def note(msg: str) -> None:
