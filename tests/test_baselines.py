@@ -122,3 +122,21 @@ def test_accumulate_icp_falls_back_to_the_tracker_box():
     assert s.n_fallback == 1
     np.testing.assert_allclose(c.rotation, np.eye(3), atol=1e-12)
     np.testing.assert_allclose(c.translation, 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("method", ["template", "accumulate-icp"])
+def test_baselines_run_in_the_pipeline(tiny_root: Path, tmp_path: Path, method: str):
+    import pandas as pd
+
+    out = tmp_path / method
+    res = CliRunner().invoke(cli, ["complete", "--seq", "3", "--root", str(tiny_root), "--tracks",
+                                   "gt", "--out", str(out), "--method", method, "-q"])
+    assert res.exit_code == 0, res.output
+    df = pd.read_csv(out / "0003" / "frames.csv")
+    assert (df.status == "ok").all() and len(df) == 8
+    assert np.isfinite(df[["ref_x", "ref_y", "ref_z", "ref_ry"]].to_numpy()).all()
+    shift = np.hypot(df.ref_x - df.x, df.ref_z - df.z)
+    if method == "template":  # no alignment: the refined box is the tracker's
+        assert shift.max() < 1e-6
+    else:  # registered uniform-random crops: corrected, but not far
+        assert shift.max() < 0.5
