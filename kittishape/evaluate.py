@@ -19,7 +19,6 @@ Tables VII and IX); the main temporal and baseline runs over ``frames`` (10, Tab
 
 from __future__ import annotations
 
-import sys
 import time
 import zlib
 from dataclasses import dataclass
@@ -29,6 +28,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from kittishape import progress
 from kittishape.datasets.meshes import mesh_files
 from kittishape.datasets.simcars import SimCarsDataset
 from kittishape.eval_errors import (
@@ -92,10 +92,12 @@ def _run_network(method: TemporalMethod, ds: SimCarsDataset, items: list[int], n
         aligned = torch.stack([b["aligned"] for b in batch])
         gt = torch.stack([b["gt"] for b in batch])
         rot_gt = torch.stack([b["rot"] for b in batch])
+        box = torch.stack([b["box"] for b in batch])  # (B, T, 3) tracker l, w, h / diagonal
         states = [TrackState() for _ in chunk]
         for t in range(n_frames):
             out = method.net.step(states, partial[:, t].to(method.dtype), refine=refine,
-                                  temporal=temporal)
+                                  temporal=temporal,
+                                  box=box[:, t] if method.net.cfg.box_input else None)
             cds[k:k + len(chunk), t] = _cd(out.final, gt)
             if t == 0:
                 a0 = out.enc.aligned[0].float()
@@ -123,12 +125,13 @@ def _run_baseline(method: CompletionMethod, ds: SimCarsDataset, items: list[int]
 
 
 def _ablation_tables(cfg: EvalConfig, method: TemporalMethod,
-                     baselines: dict[str, CompletionMethod], note) -> dict[str, pd.DataFrame]:
+                     baselines: dict[str, CompletionMethod], note, quiet: bool
+                     ) -> dict[str, pd.DataFrame]:
     """The paper's tables on procedural test cars (paper disturbance): frames, alignment,
     inputs and their long form ``raw``."""
     n_pts = method.net.cfg.n_points
     rows, align_rows, input_rows = [], [], []
-    for d in range(cfg.draws):
+    for d in progress.track(range(cfg.draws), "evaluating (draws)", quiet):
         ds = SimCarsDataset(Path(cfg.data), "test", n_frames=cfg.frames, n_points=n_pts,
                             kind=cfg.kind, first_frames=True, seed=cfg.seed + 1000 * d,
                             limit=cfg.shapes)
@@ -169,14 +172,14 @@ def _ablation_tables(cfg: EvalConfig, method: TemporalMethod,
 
 
 def _error_tables(cfg: EvalConfig, methods: dict[str, CompletionMethod], n_points: int,
-                  note) -> dict[str, pd.DataFrame]:
+                  note, quiet: bool) -> dict[str, pd.DataFrame]:
     """The decomposed errors (:mod:`kittishape.eval_errors`) of every method."""
     proc = []
     if cfg.shapes > 0:
         proc = procedural_cars(Path(cfg.data), cfg.shapes, cfg.frames, cfg.kind, note=note)
         note(f"errors: {len(proc)} procedural test car(s) loaded")
     recs: list[dict] = []
-    for d in range(cfg.draws):
+    for d in progress.track(range(cfg.draws), "evaluating errors (draws)", quiet):
         cars = list(proc)
         if cfg.meshes:
             cars += mesh_cars(Path(cfg.meshes), d, cfg.frames, cfg.seed)
@@ -217,7 +220,7 @@ def _evaluate(cfg: EvalConfig, quiet: bool) -> dict[str, pd.DataFrame]:
 
     def note(msg: str) -> None:
         if not quiet:
-            print(f"[{time.perf_counter() - t0:6.0f} s] {msg}", file=sys.stderr)
+            progress.note(f"[{time.perf_counter() - t0:6.0f} s] {msg}")
 
     weights = Path(cfg.weights) if cfg.weights else None
     template = Path(cfg.template) if cfg.template else None
@@ -230,9 +233,9 @@ def _evaluate(cfg: EvalConfig, quiet: bool) -> dict[str, pd.DataFrame]:
     tables: dict[str, pd.DataFrame] = {}
     if cfg.ablations and cfg.shapes > 0:
         tables.update(_ablation_tables(cfg, net, {k: m for k, m in methods.items()
-                                                  if k != "temporal"}, note))
+                                                  if k != "temporal"}, note, quiet))
     if cfg.errors and (cfg.shapes > 0 or cfg.meshes):
-        tables.update(_error_tables(cfg, methods, n_points, note))
+        tables.update(_error_tables(cfg, methods, n_points, note, quiet))
     if cfg.real_root:
         tables["real_pose"] = real_pose_table(Path(cfg.real_root), cfg.real_tracks, methods,
                                               cfg.real_seq, cfg.real_frames, cfg.seed,
@@ -249,7 +252,7 @@ def write_results(tables: dict[str, pd.DataFrame], out: Path, cfg: EvalConfig | 
     from dataclasses import asdict
 
     from kittishape.formats.atomic import atomic_write_text
-    from kittishape.render import line_plot, write_png
+    from kittishape.render import line_plot, save_png
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -265,12 +268,10 @@ def write_results(tables: dict[str, pd.DataFrame], out: Path, cfg: EvalConfig | 
     if "frames" in tables:
         fr = tables["frames"]
         series = {f"{m} ({i})": fr.loc[(m, i)].dropna().to_numpy() for m, i in fr.index}
-        write_png(out / "cd_over_frames.png", line_plot(series, xlabel="frame",
-                                                        ylabel="CD x1e4"))
-        # the plot carries no font: its legend (colour swatches, top to bottom) is listed here
-        atomic_write_text(out / "cd_over_frames.txt", "CD x1e4 over frames; legend top to "
-                          "bottom:\n" + "\n".join(f"{k + 1}. {name}"
-                                                  for k, name in enumerate(series)) + "\n")
+        save_png(line_plot(series, xlabel="frame of the sequence",
+                           ylabel="CD ×10⁴ to ground truth",
+                           title="Per-frame CD, held-out simulated cars", logy=True),
+                 out / "cd_over_frames.png")
         paths.append(out / "cd_over_frames.png")
     return paths
 

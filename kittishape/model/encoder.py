@@ -51,18 +51,26 @@ class EncoderOutput:
 
 
 class MultiResolutionEncoder(nn.Module):
+    """Per resolution: T-Net alignment, then the PCN-style encoder; codes reduced to S_final.
+
+    ``align_iters`` > 1 applies each T-Net again to its own aligned output and composes the
+    alignments (an inference-time choice: the T-Nets are trained on the mixture of no error,
+    tracker error and the paper's disturbance, so they also see small residuals).
+    """
+
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
+        self.align_iters = 1
         self.tnets = nn.ModuleList(AlignTNet(cfg.tnet_widths, cfg.tnet_fc)
                                    for _ in range(cfg.n_resolutions))
         self.encoders = nn.ModuleList(ResolutionEncoder(cfg) for _ in range(cfg.n_resolutions))
-        c = cfg.enc_widths2[-1]
-        self.reduce = PointMLP((c * cfg.n_resolutions, cfg.code_dim, cfg.code_dim),
-                               last_act=False)
+        c = cfg.enc_widths2[-1] * cfg.n_resolutions + (3 if cfg.box_input else 0)
+        self.reduce = PointMLP((c, cfg.code_dim, cfg.code_dim), last_act=False)
 
-    def forward(self, points: torch.Tensor) -> EncoderOutput:
-        """points (B, N, 3), disturbed input in the tracker's normalised frame."""
+    def forward(self, points: torch.Tensor, box: torch.Tensor | None = None) -> EncoderOutput:
+        """points (B, N, 3), disturbed input in the tracker's normalised frame; box (B, 3) the
+        tracker box's l, w, h / diagonal (used when ``cfg.box_input``)."""
         b, n, _ = points.shape
         # nested FPS N → N/2 → N/4 equals prefixes of one FPS order (see ops.fps)
         order = self.fps_order(points)
@@ -73,12 +81,20 @@ class MultiResolutionEncoder(nn.Module):
         for cloud, tnet, enc in zip(clouds, self.tnets, self.encoders):
             r, t = tnet(cloud)
             a = cloud.float() @ r.transpose(1, 2) + t[:, None]
+            for _ in range(self.align_iters - 1):
+                r2, t2 = tnet(a.to(points.dtype))
+                r, t = r2 @ r, (r2 @ t[:, :, None])[:, :, 0] + t2
+                a = cloud.float() @ r.transpose(1, 2) + t[:, None]
             code, m = enc(a.to(points.dtype))
             rots.append(r)
             transs.append(t)
             aligned.append(a)
             fts.append(m)
             codes.append(code)
+        if self.cfg.box_input:
+            if box is None:
+                raise ValueError("this network reads the tracker box's l, w, h: pass box (B, 3)")
+            codes.append(box.to(codes[0].dtype))
         return EncoderOutput(idx, rots, transs, aligned, fts, self.reduce(torch.cat(codes, -1)),
                              order)
 
