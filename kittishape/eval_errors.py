@@ -80,7 +80,8 @@ def procedural_cars(data: Path, n_shapes: int, n_frames: int, kind: str = "lidar
     """The first ``n_shapes`` cars of a split, their first ``n_frames`` views.
 
     The second truth sample is redrawn from the car's generator seed; when the generator no
-    longer makes the stored car (other dims), it is left out and the reference rows are empty.
+    longer makes the stored car (redrawing the stored sample does not reproduce it), it is left
+    out and the reference rows are empty.
     """
     from kittishape.datasets.simcars import SimCarsDataset
     from kittishape.sim.shapes import generate_car, ground_truth_points
@@ -93,10 +94,13 @@ def procedural_cars(data: Path, n_shapes: int, n_frames: int, kind: str = "lidar
         dims = ds.dims(i)
         car = generate_car(seed)
         gt2 = None
-        if np.allclose(car.dims, dims, atol=1e-3):
-            diag = math.sqrt(sum(d * d for d in dims))
-            gt2 = (ground_truth_points(car, len(ds.gt(i)), seed=seed + 7_777_777) / diag
-                   ).astype(np.float32)
+        diag = math.sqrt(sum(d * d for d in dims))
+        n = len(ds.gt(i))
+        # make-data drew the stored sample with the car's seed: the same car redraws it
+        same = np.allclose(car.dims, dims, atol=1e-3) and np.allclose(
+            ground_truth_points(car, n, seed=seed) / diag, ds.gt(i), atol=1e-4)
+        if same:
+            gt2 = (ground_truth_points(car, n, seed=seed + 7_777_777) / diag).astype(np.float32)
         else:
             stale += 1
         cars.append(EvalCar("procedural", f"{split}/{seed}", [ds.view(i, kind, v)
