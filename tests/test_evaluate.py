@@ -142,3 +142,23 @@ def test_user_errors(tmp_path: Path):
         assert len(lines) == 1 and msg in lines[0], res.output
     res = runner.invoke(cli, ["evaluate", "--error", "kitti,bogus"])
     assert res.exit_code == 2 and "comma-separated" in res.output
+
+
+def test_floor_only_where_the_generator_still_makes_the_stored_car(sim_data, tmp_path: Path):
+    import shutil
+
+    from kittishape.eval_errors import procedural_cars
+
+    assert all(c.gt2 is not None for c in procedural_cars(sim_data, 2, 2))
+    stale = tmp_path / "stale"
+    shutil.copytree(sim_data, stale)
+    f = stale / "test" / "shard_0000.npz"
+    z = dict(np.load(f))
+    z["gt"] = z["gt"] * 1.01  # as if made by another car generator
+    np.savez(f, **z)
+    from kittishape.datasets import simcars
+
+    simcars._load_shard.cache_clear()
+    notes = []
+    assert all(c.gt2 is None for c in procedural_cars(stale, 2, 2, note=notes.append))
+    assert "not remade" in notes[0]
