@@ -88,6 +88,10 @@ def cli() -> None:
               help="A track missing for more frames restarts its temporal state.")
 @click.option("--precision", type=click.Choice(["fp32", "bf16"]), default="fp32",
               show_default=True, help="Network arithmetic (bf16 is faster on AMX CPUs).")
+@click.option("--offline", is_flag=True,
+              help="Batch mode: every frame's output draws on the whole tracklet (two passes; "
+              "temporal: each frame starts from the tracklet's final memory; accumulate: all "
+              "of its crops).")
 @click.option("--workers", type=click.IntRange(1), default=1, show_default=True,
               help="Run sequences in parallel on a Dask LocalCluster of this many processes "
                    "(1: serial, no Dask).")
@@ -103,8 +107,8 @@ def cli() -> None:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar, notes or tables.")
 def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, min_score, frames,
-             classes, n_points, margin, ground, min_points, max_gap, precision, workers,
-             scheduler, group_frames, strict, overwrite, seed, quiet) -> None:
+             classes, n_points, margin, ground, min_points, max_gap, precision, offline,
+             workers, scheduler, group_frames, strict, overwrite, seed, quiet) -> None:
     """Complete every tracked car of one or many sequences, frame by frame.
 
     Writes OUT/SSSS/TTTT/FFFFFF.ply (normalised canonical frame), FFFFFF_velo.ply (velodyne
@@ -151,7 +155,7 @@ def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, mi
         seq=seqs[0], root=str(root), split=split, tracks=tracks, out=str(out), method=method,
         weights=str(weights) if weights else None, batch_size=batch_size, min_score=min_score,
         frames=frames, seed=seed, classes=tuple(classes), max_gap=max_gap, n_out=2048,
-        precision=precision,
+        precision=precision, offline=offline,
         crop=CropConfig(margin=margin, ground=ground, min_points=min_points),
     )
     opts = BatchOptions(workers=workers, scheduler=scheduler, strict=strict, overwrite=overwrite,

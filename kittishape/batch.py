@@ -171,7 +171,8 @@ def cached_method(cfg: PipelineConfig) -> CompletionMethod:
     """The run's method, built once per process (a Dask worker loads the network once)."""
     global _LOADS
     weights, sha = resolve_weights(cfg)
-    key = (cfg.method, str(weights), sha, cfg.precision, cfg.n_out)
+    # everything load_method reads: a cached method must behave as a fresh one would
+    key = (cfg.method, str(weights), sha, cfg.precision, cfg.n_out, cfg.batch_size, cfg.offline)
     with _METHODS_LOCK:
         m = _METHODS.get(key)
         if m is None:

@@ -87,6 +87,7 @@ class PipelineConfig:
     max_gap: int = 5
     n_out: int = 2048
     precision: str = "fp32"
+    offline: bool = False  # every frame's output draws on the whole tracklet (two passes)
     crop: CropConfig = field(default_factory=CropConfig)
 
     def identity(self, weights_sha256: str | None = None) -> dict[str, Any]:
@@ -139,6 +140,11 @@ def load_method(cfg: PipelineConfig) -> CompletionMethod:
     method = make_method(cfg.method, cfg.n_out, w, cfg.precision)
     if hasattr(method, "pad_to"):  # the network: fixed-size batches, bit-exact outputs
         method.pad_to = cfg.batch_size
+    if cfg.offline:
+        if not hasattr(method, "offline"):
+            raise UserError(f"--offline: method '{cfg.method}' has no offline mode (temporal "
+                            "and accumulate have)")
+        method.offline = True
     return method
 
 
@@ -268,6 +274,13 @@ class CompletionPipeline:
         ego = self.seq.ego_poses()
         stats = StreamStats(tracklets=len(tracklets))
         frames_sorted = sorted(by_frame)
+        for p in range(method.passes - 1):  # offline: see every tracklet to its end first
+            with progress.bar(frames_sorted, label=f"{self.label} (pass {p + 1})",
+                              quiet=self.quiet or not self.bars) as bar:
+                for frame in bar:
+                    self._process_frame(frame, by_frame[frame], states, records, gt, ego,
+                                        write=False)
+            method.next_pass(list(states.values()))
         with progress.bar(frames_sorted, label=self.label, quiet=self.quiet or not self.bars
                           ) as bar:
             for frame in bar:
@@ -442,14 +455,17 @@ class CompletionPipeline:
         return self.out_dir / f"{t.track_id:04d}{suffix}"
 
     def _process_frame(self, frame: int, items: list[tuple[Tracklet, TrackRow]],
-                       states: dict, records: dict, gt: dict, ego: np.ndarray | None
-                       ) -> tuple[int, int]:
-        """Crop and complete one frame's boxes; returns (frames completed, bad scans)."""
+                       states: dict, records: dict, gt: dict, ego: np.ndarray | None,
+                       write: bool = True) -> tuple[int, int]:
+        """Crop and complete one frame's boxes; returns (frames completed, bad scans).
+        ``write=False`` (an offline method's earlier passes) only updates the states."""
         cfg = self.cfg
         t = time.perf_counter()
         try:
             scan = self.seq.scan(frame)[:, :3]
         except BadScanError as e:
+            if not write:
+                return 0, 0  # recorded (and warned about) in the last pass
             if self.strict:
                 raise UserError(f"{e} (--strict)") from None
             self.warn(f"{self.seq.name} frame {frame}: bad scan, {e.reason}; recorded as "
@@ -465,7 +481,7 @@ class CompletionPipeline:
             nf = normalise_frame(scan, row, self.seq.calib, cfg.crop, tl.key, rng)
             if len(nf.points):
                 ready.append((tl, nf))
-            else:
+            elif write:
                 records[tl.key].append(self._record(tl, row, "too_few_points", nf.n_observed))
         self.timings["crop_s"] += time.perf_counter() - t
         for i in range(0, len(ready), cfg.batch_size):
@@ -473,6 +489,8 @@ class CompletionPipeline:
             t = time.perf_counter()
             comps = self.method.step([states[tl.key] for tl, _ in chunk], [nf for _, nf in chunk])
             self.timings["method_s"] += time.perf_counter() - t
+            if not write:
+                continue
             t = time.perf_counter()
             for (tl, nf), comp in zip(chunk, comps):
                 records[tl.key].append(self._write_output(tl, nf, comp, gt.get(tl.track_id), ego))

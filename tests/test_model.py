@@ -19,7 +19,10 @@ TINY = PRESETS["tiny"]
 @pytest.fixture
 def net() -> TemporalCompletionNet:
     torch.manual_seed(0)
-    return TemporalCompletionNet(TINY).eval()
+    n = TemporalCompletionNet(TINY).eval()
+    with torch.no_grad():  # the refiner's head starts at zero: give it a say, as training does
+        n.refiner.head.weight.normal_(0.0, 0.5)
+    return n
 
 
 def test_shapes_of_every_part(net):
@@ -89,6 +92,10 @@ def test_tracklets_of_different_ages_batch_together(net):
     both = net.step([s_old, TrackState()], torch.cat([a[2:3], b]))
     torch.testing.assert_close(both.final[0], ref_old.final[0], atol=2e-5, rtol=1e-4)
     torch.testing.assert_close(both.final[1], ref_new.final[0], atol=2e-5, rtol=1e-4)
+    # a young tracklet's window slots must not change what FE sees (no duplicates of its frame)
+    young = net.step([TrackState(), TrackState()], torch.cat([b, b]))
+    assert (ref_new.final[0] - ref_new.p_in[0]).abs().max() > 1e-4  # the refiner acts
+    torch.testing.assert_close(young.final[1], ref_new.final[0], atol=2e-5, rtol=1e-4)
 
 
 def test_memory_changes_the_output(net):

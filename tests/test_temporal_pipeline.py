@@ -92,6 +92,54 @@ def test_temporal_is_deterministic_and_batch_invariant(tiny_root: Path, tmp_path
         np.testing.assert_allclose(outs[0][k], outs[1][k], atol=1e-5)  # batched: same to fp32
 
 
+def _complete(root: Path, out: Path, *extra: str) -> pd.DataFrame:
+    res = CliRunner().invoke(cli, ["complete", "--seq", "3", "--root", str(root), "--tracks",
+                                   "gt", "--out", str(out), "-q", *extra])
+    assert res.exit_code == 0, res.output
+    return pd.read_csv(out / "0003" / "frames.csv")
+
+
+def test_offline_accumulate_fuses_the_whole_tracklet(tiny_root: Path, tmp_path: Path):
+    on = _complete(tiny_root, tmp_path / "on", "--method", "accumulate")
+    off = _complete(tiny_root, tmp_path / "off", "--method", "accumulate", "--offline")
+    assert list(off.status) == list(on.status)
+    first = on[(on.track_id == 7) & (on.frame == 0)].iloc[0]
+    last = on[(on.track_id == 7) & (on.frame == 3)].iloc[0]
+    # frame 0 online holds frame 0's crop only; offline it holds all four frames' crops
+    obs3 = read_ply(tmp_path / "on" / "0003" / last.ply.replace(".ply", "_obs.ply"))
+    from kittishape.ops.chamfer import chamfer_np
+
+    def near(ply_path):
+        pts = read_ply(ply_path).astype(np.float64)
+        d = ((obs3[:, None, :] - pts[None]) ** 2).sum(-1).min(1)
+        return float(np.mean(d < 1e-10))
+
+    assert near(tmp_path / "on" / "0003" / first.ply) < 0.5
+    assert near(tmp_path / "off" / "0003" / first.ply) > 0.2
+    cfg = json.loads((tmp_path / "off" / "0003" / "config.json").read_text())
+    assert cfg["identity"]["offline"] is True
+    assert chamfer_np(read_ply(tmp_path / "off" / "0003" / first.ply),
+                      read_ply(tmp_path / "off" / "0003" / last.ply)) < 0.01
+
+
+def test_offline_temporal_starts_every_frame_from_the_final_memory(tiny_root: Path,
+                                                                  tmp_path: Path,
+                                                                  small_weights: Path):
+    w = ("--weights", str(small_weights))
+    on = _complete(tiny_root, tmp_path / "on", *w)
+    off = _complete(tiny_root, tmp_path / "off", *w, "--offline")
+    again = _complete(tiny_root, tmp_path / "again", *w, "--offline")
+    assert list(off.status) == list(on.status) and (off.status == "ok").sum() == 8
+    for a, b, c in zip(on.ply, off.ply, again.ply):
+        pa, pb = (read_ply(tmp_path / d / "0003" / f) for d, f in (("on", a), ("off", b)))
+        assert np.abs(pa - pb).max() > 1e-6  # the memory changed the output
+        np.testing.assert_array_equal(pb, read_ply(tmp_path / "again" / "0003" / c))
+    res = CliRunner().invoke(cli, ["complete", "--seq", "3", "--root", str(tiny_root),
+                                   "--tracks", "gt", "--out", str(tmp_path / "raw"),
+                                   "--method", "raw", "--offline", "-q"])
+    assert res.exit_code == 2 and "offline" in res.stderr
+
+
 def test_missing_weights_is_one_clear_error(tiny_root: Path, tmp_path: Path):
     res = CliRunner().invoke(cli, ["complete", "--seq", "3", "--root", str(tiny_root), "--tracks",
                                    "gt", "--out", str(tmp_path / "o"), "--weights",

@@ -36,9 +36,18 @@ class Completion:
 
 
 class CompletionMethod(ABC):
-    """Base class: ``new_state`` per tracklet, ``step`` per batch of frames."""
+    """Base class: ``new_state`` per tracklet, ``step`` per batch of frames.
+
+    Offline methods see every tracklet more than once: the caller streams all frames ``passes``
+    times, calls :meth:`next_pass` between passes, and keeps only the last pass's outputs, so
+    every frame's output can draw on the whole tracklet.
+    """
 
     name: str = "base"
+    passes: int = 1
+
+    def next_pass(self, states: list[Any]) -> None:  # noqa: B027  (online methods: nothing)
+        """Prepare the tracklets' states (each seen to its end) for another pass."""
 
     def config(self) -> dict[str, Any]:
         """Settings written beside the results (must identify the method's behaviour)."""

@@ -31,6 +31,8 @@ class TemporalMethod(CompletionMethod):
         precision: ``fp32`` or ``bf16`` (weights and activations cast to bfloat16: AMX matmuls).
         refine / temporal: the ablations (no stage 2; no memory and window).
         align_iters: T-Net passes (>1: each T-Net re-aligns its own output; see the encoder).
+        offline: two passes over each tracklet; in the second every frame starts from the
+            tracklet's final memory (its whole past and future) instead of its running memory.
         pad_to: run every batch at this many rows (dummy rows discarded). Matrix products round
             differently at different row counts, so without it a tracklet's output would depend
             in its last bits on how many tracklets happen to share its batch (and a resumed run,
@@ -42,7 +44,8 @@ class TemporalMethod(CompletionMethod):
     def __init__(self, net: TemporalCompletionNet, info: dict | None = None,
                  precision: str = "fp32", device: str = "cpu", refine: bool = True,
                  temporal: bool = True, weights: Path | None = None,
-                 align_iters: int = 1, pad_to: int | None = None) -> None:
+                 align_iters: int = 1, pad_to: int | None = None, offline: bool = False
+                 ) -> None:
         self.precision, self.device = precision, torch.device(device)
         self.dtype = torch.bfloat16 if precision == "bf16" else torch.float32
         self.net = net.to(self.device, self.dtype).eval()
@@ -53,6 +56,15 @@ class TemporalMethod(CompletionMethod):
         self.align_iters = align_iters
         self.net.encoder.align_iters = align_iters
         self.pad_to = pad_to
+        self.offline = offline
+
+    @property
+    def passes(self) -> int:
+        return 2 if self.offline else 1
+
+    def next_pass(self, states: list[TrackState]) -> None:
+        for s in states:  # the final memory seeds every frame of the replay
+            s.replay, s.window = s.hidden, []
 
     @classmethod
     def from_weights(cls, path: Path | None = None, precision: str = "fp32",
@@ -66,6 +78,7 @@ class TemporalMethod(CompletionMethod):
     def config(self) -> dict:
         return {"method": self.name, "weights": str(self.weights), "refine": self.refine,
                 "temporal": self.temporal, "align_iters": self.align_iters,
+                "offline": self.offline,
                 "model": self.net.cfg.to_dict(),
                 "trained": {k: self.info.get(k) for k in ("stage", "steps", "date")}}
 
@@ -86,6 +99,9 @@ class TemporalMethod(CompletionMethod):
         ``box_input``; ignored by the others).
         """
         box = box.to(self.device) if box is not None and self.net.cfg.box_input else None
+        for s in states:
+            if s.replay is not None:
+                s.hidden = s.replay
         b = len(states)
         x = x.to(self.device, self.dtype)
         if self.pad_to is not None and b < self.pad_to:

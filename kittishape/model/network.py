@@ -15,6 +15,8 @@ from kittishape.model.refine import Refiner
 from kittishape.model.temporal import ShapeGRU
 from kittishape.ops.fps import gather_points
 
+FAR = 10.0  # normalised units: beyond any ball query of the unit-ball clouds
+
 # l, w, h / diagonal of KITTI's mean car (3.90 × 1.62 × 1.51 m): benchmarks and examples
 TYPICAL_BOX = (0.870, 0.362, 0.337)
 
@@ -27,10 +29,12 @@ def typical_box(batch: int) -> torch.Tensor:
 @dataclass
 class TrackState:
     """One tracklet's memory: the GRU hidden state (layers, C) and the window of past aligned
-    clouds (each (n_fe, 3), FPS subset of P_align⁰), most recent last."""
+    clouds (each (n_fe, 3), FPS subset of P_align⁰), most recent last; ``replay`` (offline
+    mode) a fixed hidden state each step starts from."""
 
     hidden: torch.Tensor | None = None
     window: list[torch.Tensor] = field(default_factory=list)
+    replay: torch.Tensor | None = None  # offline second pass: the memory every frame starts from
 
 
 @dataclass
@@ -92,7 +96,12 @@ class TemporalCompletionNet(nn.Module):
             window = current
         else:
             if past_valid is not None:
-                past = torch.where(past_valid[:, :, None, None], past.float(), current[:, None])
+                # a tracklet with no past: one slot holds this frame, the others the same points
+                # moved far out of every ball, so FE sees exactly FE(p, current), as it does when
+                # the whole batch is young (no duplicates crowding the k nearest)
+                cur = current[:, None].float()
+                fill = torch.cat([cur, (cur + FAR).expand(-1, past.shape[1] - 1, -1, -1)], 1)
+                past = torch.where(past_valid[:, :, None, None], past.float(), fill)
             window = past.reshape(past.shape[0], -1, 3)
         final, graph = self.refiner(p_in.to(partial.dtype), is_ctrl, current.to(partial.dtype),
                                     window.to(partial.dtype))
