@@ -87,6 +87,7 @@ class PipelineConfig:
     max_gap: int = 5
     n_out: int = 2048
     precision: str = "fp32"
+    offline: bool = False  # every frame's output draws on the whole tracklet (two passes)
     crop: CropConfig = field(default_factory=CropConfig)
 
     def identity(self, weights_sha256: str | None = None) -> dict[str, Any]:
@@ -94,12 +95,15 @@ class PipelineConfig:
 
         ``weights`` is the SHA-256 of the weights file that ran (``temporal`` only: the
         content, so a moved file still matches and a changed ``$KITTISHAPE_WEIGHTS`` does not);
-        ``precision`` counts for ``temporal`` only.
+        ``precision`` and ``batch_size`` count for ``temporal`` only (batches run at a fixed
+        row count, so outputs are bit-exact for a given batch size whatever the batch-mates;
+        another batch size moves them by ~1e-7).
         """
         d = asdict(self)
-        for k in ("out", "batch_size"):  # do not change what a frame's output is
-            d.pop(k)
         temporal = self.method == "temporal"
+        d.pop("out")
+        if not temporal:  # the batch size changes the network's rounding, nothing else's
+            d.pop("batch_size")
         d["weights"] = weights_sha256 if temporal else None
         d["precision"] = self.precision if temporal else None
         d["frames"] = list(d["frames"]) if d["frames"] else None
@@ -133,7 +137,15 @@ def file_sha256(path: Path) -> str | None:
 def load_method(cfg: PipelineConfig) -> CompletionMethod:
     """Build the run's method (``temporal`` loads its weights)."""
     w, _ = resolve_weights(cfg)
-    return make_method(cfg.method, cfg.n_out, w, cfg.precision)
+    method = make_method(cfg.method, cfg.n_out, w, cfg.precision)
+    if hasattr(method, "pad_to"):  # the network: fixed-size batches, bit-exact outputs
+        method.pad_to = cfg.batch_size
+    if cfg.offline:
+        if not hasattr(method, "offline"):
+            raise UserError(f"--offline: method '{cfg.method}' has no offline mode (temporal "
+                            "and accumulate have)")
+        method.offline = True
+    return method
 
 
 @dataclass
@@ -262,6 +274,13 @@ class CompletionPipeline:
         ego = self.seq.ego_poses()
         stats = StreamStats(tracklets=len(tracklets))
         frames_sorted = sorted(by_frame)
+        for p in range(method.passes - 1):  # offline: see every tracklet to its end first
+            with progress.bar(frames_sorted, label=f"{self.label} (pass {p + 1})",
+                              quiet=self.quiet or not self.bars) as bar:
+                for frame in bar:
+                    self._process_frame(frame, by_frame[frame], states, records, gt, ego,
+                                        write=False)
+            method.next_pass(list(states.values()))
         with progress.bar(frames_sorted, label=self.label, quiet=self.quiet or not self.bars
                           ) as bar:
             for frame in bar:
@@ -436,14 +455,17 @@ class CompletionPipeline:
         return self.out_dir / f"{t.track_id:04d}{suffix}"
 
     def _process_frame(self, frame: int, items: list[tuple[Tracklet, TrackRow]],
-                       states: dict, records: dict, gt: dict, ego: np.ndarray | None
-                       ) -> tuple[int, int]:
-        """Crop and complete one frame's boxes; returns (frames completed, bad scans)."""
+                       states: dict, records: dict, gt: dict, ego: np.ndarray | None,
+                       write: bool = True) -> tuple[int, int]:
+        """Crop and complete one frame's boxes; returns (frames completed, bad scans).
+        ``write=False`` (an offline method's earlier passes) only updates the states."""
         cfg = self.cfg
         t = time.perf_counter()
         try:
             scan = self.seq.scan(frame)[:, :3]
         except BadScanError as e:
+            if not write:
+                return 0, 0  # recorded (and warned about) in the last pass
             if self.strict:
                 raise UserError(f"{e} (--strict)") from None
             self.warn(f"{self.seq.name} frame {frame}: bad scan, {e.reason}; recorded as "
@@ -459,7 +481,7 @@ class CompletionPipeline:
             nf = normalise_frame(scan, row, self.seq.calib, cfg.crop, tl.key, rng)
             if len(nf.points):
                 ready.append((tl, nf))
-            else:
+            elif write:
                 records[tl.key].append(self._record(tl, row, "too_few_points", nf.n_observed))
         self.timings["crop_s"] += time.perf_counter() - t
         for i in range(0, len(ready), cfg.batch_size):
@@ -467,6 +489,8 @@ class CompletionPipeline:
             t = time.perf_counter()
             comps = self.method.step([states[tl.key] for tl, _ in chunk], [nf for _, nf in chunk])
             self.timings["method_s"] += time.perf_counter() - t
+            if not write:
+                continue
             t = time.perf_counter()
             for (tl, nf), comp in zip(chunk, comps):
                 records[tl.key].append(self._write_output(tl, nf, comp, gt.get(tl.track_id), ego))
