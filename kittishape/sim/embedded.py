@@ -14,7 +14,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-EMBEDDED_VERSION = "sim-v1"
+EMBEDDED_VERSION = "sim-v2"  # v2: the widened procedural car space
 EMBEDDED_FRAMES = 40
 EMBEDDED_CARS = 6
 
