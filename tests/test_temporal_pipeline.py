@@ -18,6 +18,7 @@ from kittishape.formats.ply import read_ply
 from kittishape.model.config import ModelConfig
 from kittishape.model.io import save_weights
 from kittishape.model.network import TemporalCompletionNet
+from kittishape.sim.embedded import EMBEDDED_VERSION
 
 # a small net with the default 2048-point input and output, so it plugs into the pipeline as is
 SMALL = ModelConfig(tnet_widths=(8, 16), tnet_fc=(16,), enc_widths1=(8, 16), ftnet_widths=(8, 16),
@@ -159,7 +160,7 @@ def test_embedded_default_main_job(tmp_path: Path, monkeypatch, small_weights: P
     seq_dir = tmp_path / "results" / "temporal" / "0017"
     assert f"-> {Path('results') / 'temporal' / '0017'}" in res.output
     frames = pd.read_csv(seq_dir / "frames.csv")
-    sim_tracks = {int(k) for k in json.loads((tmp_path / "cache" / "sim-v1" / "training" /
+    sim_tracks = {int(k) for k in json.loads((tmp_path / "cache" / EMBEDDED_VERSION / "training" /
                                               "shapes" / "0017" / "scene.json").read_text())
                   ["tracker_ids"]}
     ok = frames[frames.status == "ok"]
