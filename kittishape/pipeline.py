@@ -92,6 +92,7 @@ class PipelineConfig:
     max_gap: int = 5
     n_out: int = 2048
     precision: str = "fp32"
+    offline: bool = False  # every frame's output draws on the whole tracklet (two passes)
     crop: CropConfig = field(default_factory=CropConfig)
 
     def identity(self, weights_sha256: str | None = None) -> dict[str, Any]:
@@ -144,6 +145,11 @@ def load_method(cfg: PipelineConfig) -> CompletionMethod:
     method = make_method(cfg.method, cfg.n_out, w, cfg.precision)
     if hasattr(method, "pad_to"):  # the network: fixed-size batches, bit-exact outputs
         method.pad_to = cfg.batch_size
+    if cfg.offline:
+        if not hasattr(method, "offline"):
+            raise UserError(f"--offline: method '{cfg.method}' has no offline mode (temporal "
+                            "and accumulate have)")
+        method.offline = True
     return method
 
 
@@ -312,16 +318,16 @@ class CompletionPipeline:
         writes: deque[Future] = deque()
         figs: deque[Future] = deque()
         try:
+            for p in range(method.passes - 1):  # offline: see every tracklet to its end first
+                with progress.bar(frames_sorted, label=f"{self.label} (pass {p + 1})",
+                                  quiet=self.quiet or not self.bars) as bar:
+                    for _, (ready, _) in self._read_ahead(reader, bar, by_frame, records,
+                                                          write=False):
+                        self._complete(ready, states, steppers)
+                method.next_pass(list(states.values()))
             with progress.bar(frames_sorted, label=self.label,
                               quiet=self.quiet or not self.bars) as bar:
-                ahead = (reader.submit(self._read_crop, frames_sorted[0],
-                                       by_frame[frames_sorted[0]], records)
-                         if frames_sorted else None)
-                for i, frame in enumerate(bar):
-                    ready, bad = ahead.result()
-                    if i + 1 < len(frames_sorted):
-                        nxt = frames_sorted[i + 1]
-                        ahead = reader.submit(self._read_crop, nxt, by_frame[nxt], records)
+                for frame, (ready, bad) in self._read_ahead(reader, bar, by_frame, records):
                     done = self._complete(ready, states, steppers)
                     stats.frames_completed += len(done)
                     stats.bad_scans += bad
@@ -506,15 +512,33 @@ class CompletionPipeline:
         suffix = t.key[len(str(t.track_id)):]
         return self.out_dir / f"{t.track_id:04d}{suffix}"
 
-    def _read_crop(self, frame: int, items: list[tuple[Tracklet, TrackRow]], records: dict
-                   ) -> tuple[list[tuple[Tracklet, NormalisedFrame]], int]:
+    def _read_ahead(self, reader, frames, by_frame: dict, records: dict, write: bool = True):
+        """Yield ``(frame, _read_crop(...))`` for each of ``frames`` in order, the next frame's
+        read and crop running on ``reader`` while the caller works on this one."""
+        frames = iter(frames)
+        frame = next(frames, None)
+        ahead = (reader.submit(self._read_crop, frame, by_frame[frame], records, write)
+                 if frame is not None else None)
+        while frame is not None:
+            got = ahead.result()
+            nxt = next(frames, None)
+            if nxt is not None:
+                ahead = reader.submit(self._read_crop, nxt, by_frame[nxt], records, write)
+            yield frame, got
+            frame = nxt
+
+    def _read_crop(self, frame: int, items: list[tuple[Tracklet, TrackRow]], records: dict,
+                   write: bool = True) -> tuple[list[tuple[Tracklet, NormalisedFrame]], int]:
         """Read one frame's scan and crop its boxes; returns the crops to complete and 1 for
-        a bad scan (0 otherwise). Boxes that are not completed get their record here."""
+        a bad scan (0 otherwise). Boxes that are not completed get their record here, unless
+        ``write=False`` (an offline method's earlier passes: the states only)."""
         cfg = self.cfg
         t = time.perf_counter()
         try:
             scan = self.seq.scan(frame)[:, :3]
         except BadScanError as e:
+            if not write:
+                return [], 0  # recorded (and warned about) in the last pass
             if self.strict:
                 raise UserError(f"{e} (--strict)") from None
             self.warn(f"{self.seq.name} frame {frame}: bad scan, {e.reason}; recorded as "
@@ -531,7 +555,7 @@ class CompletionPipeline:
             nf = normalise_frame(scan, row, self.seq.calib, cfg.crop, tl.key, rng, index)
             if len(nf.points):
                 ready.append((tl, nf))
-            else:
+            elif write:
                 records[tl.key].append(self._record(tl, row, "too_few_points", nf.n_observed))
         self.timings["crop_s"] += time.perf_counter() - t
         return ready, 0

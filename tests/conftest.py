@@ -111,3 +111,14 @@ try:
     settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "kittishape"))
 except ImportError:  # hypothesis is a dev dependency; tests/test_fuzz.py needs it
     pass
+
+
+@pytest.fixture(scope="session")
+def sim_data(tmp_path_factory) -> Path:
+    """A tiny make-data folder: 3 training and 2 test cars (views, ground truth, dims)."""
+    from kittishape.datasets.simcars import write_split
+
+    root = tmp_path_factory.mktemp("simcars")
+    write_split(root, "train", 3)
+    write_split(root, "test", 2)
+    return root

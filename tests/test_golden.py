@@ -12,13 +12,6 @@ many near-equal neighbour distances, at which the former fp32-matmul distances p
 by rounding: 67 of 5.5·10⁴ k-NN and ball rows differed from the exact ones, by key gaps ≤ 1e-9,
 and the output moved by up to 1.4e-3. Random input, like real crops, has no such near-ties.
 
-The values were rewritten once, by the code of commit 002a6f9 (main after the merge of the ops
-rewrite), unchanged otherwise: that merge also made ``TemporalCompletionNet.step`` run one code
-path whatever the batch-mates' ages, and a fresh tracklet's window is now its current frame in
-every slot (duplicated points in the window's ball query) instead of the current frame once. That
-moved the first step's outputs by up to 5.8e-3 (steps 2 and 3 were unchanged, to the bit), so the
-file written before it failed on main.
-
 Regenerate (only on purpose) with ``python -m tests.test_golden``.
 """
 
@@ -38,11 +31,25 @@ TOL = 1e-4  # max |Δ| of a point coordinate, normalised units
 
 def golden_input(n: int = 2048) -> np.ndarray:
     """(STEPS, B, n, 3) float32: noisy samples of the visible faces of a car-sized box, moving a
-    little, lifted to n points by random repeats as ``frames.resample`` does (the benchmark's
-    fixed input, :func:`kittishape.bench.fixed_input`)."""
-    from kittishape.bench import fixed_input
-
-    return fixed_input(n, STEPS, DISTINCT)
+    little, lifted to n points by random repeats as ``frames.resample`` does."""
+    half = np.array([0.438, 0.175, 0.164])  # a 4.0 × 1.6 × 1.5 m car at diagonal 1
+    rs = np.random.RandomState(7)  # the legacy generator: its stream is frozen across NumPy
+    out = np.empty((STEPS, len(DISTINCT), n, 3), np.float32)
+    for t in range(STEPS):
+        ang = np.deg2rad(4.0 * t - 3.0)
+        rot = np.array([[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]])
+        shift = np.array([0.01 * t, -0.02 + 0.005 * t, 0.003 * t])
+        for b, k in enumerate(DISTINCT):
+            p = rs.uniform(-1, 1, (k, 3)) * half
+            face = rs.randint(0, 3, k)  # rear, left side, roof
+            p[face == 0, 0] = half[0]
+            p[face == 1, 1] = -half[1]
+            p[face == 2, 2] = half[2]
+            p += 0.003 * rs.standard_normal((k, 3))  # range noise
+            p = p @ rot.T + shift
+            lift = np.concatenate([np.arange(k), rs.randint(0, k, n - k)]) if k < n else None
+            out[t, b] = p if lift is None else p[lift]
+    return out
 
 
 def run_golden() -> dict[str, np.ndarray]:

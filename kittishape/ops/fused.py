@@ -58,9 +58,9 @@ def release_scratch() -> None:
 
 def usable(x: torch.Tensor) -> bool:
     """Whether the fused kernels apply to ``x``: built and enabled, float32 on the CPU, no
-    autograd."""
+    autograd, no autocast (which would run the plain layers' products in bf16)."""
     return (_ENABLED and x.dtype == torch.float32 and x.device.type == "cpu"
-            and not torch.is_grad_enabled())
+            and not torch.is_grad_enabled() and not torch.is_autocast_enabled("cpu"))
 
 
 def _threads(values: int) -> int:
