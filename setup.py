@@ -17,7 +17,7 @@ link = [] if sys.platform == "win32" else ["-pthread"]
 setup(ext_modules=[
     Extension("kittishape.ops._fps_native", ["kittishape/ops/_fps_native.c"],
               extra_compile_args=flags + link, extra_link_args=link, optional=True),
-    Extension("kittishape.ops._nn_native", ["kittishape/ops/_nn_native.c"],
+    Extension("kittishape._nn_native", ["kittishape/_nn_native.c"],
               extra_compile_args=flags + link, extra_link_args=link, optional=True),
     # `omp simd` reductions only (no OpenMP runtime)
     Extension("kittishape.ops._fused_native", ["kittishape/ops/_fused_native.c"],

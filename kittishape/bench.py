@@ -118,7 +118,7 @@ def precision_cost(net: TemporalCompletionNet, dtype: torch.dtype) -> tuple[floa
     tracklets of the fixed input (:func:`fixed_input`): the max |Δ| of an output coordinate
     (point by point, normalised frame) and the mean Chamfer distance ×10⁴ between the two
     outputs (which ignores the order of the points: FPS on rounded inputs may pick others)."""
-    from kittishape.ops.nn_np import chamfer_np
+    from kittishape.nn_np import chamfer_np
 
     ref = _outputs(net, torch.float32)
     got = _outputs(_as_precision(net, dtype), dtype)

@@ -14,7 +14,7 @@ import pandas as pd
 
 from kittishape.errors import UserError
 from kittishape.formats.ply import read_ply
-from kittishape.ops.nn_np import chamfer_np
+from kittishape.nn_np import chamfer_np
 
 GROUP = 5
 PAIRS = [f"{k}-{k + 1}" for k in range(1, GROUP)]

@@ -19,7 +19,7 @@ included), from the files a run writes:
   changes between t and t + 5 are taken out by the tracker's boxes. It asks whether the
   completion predicts the sides of the car seen later, which an observation alone cannot.
 
-Nearest-neighbour distances use :func:`kittishape.ops.nn_np.nn_sq_np` (float64, the tie rule's
+Nearest-neighbour distances use :func:`kittishape.nn_np.nn_sq_np` (float64, the tie rule's
 keys; the values of :func:`kittishape.ops.knn.nn_sq_dist` without a torch import).
 """
 
@@ -33,7 +33,7 @@ import pandas as pd
 from kittishape.boxes import rotvec_to_matrix
 from kittishape.errors import UserError
 from kittishape.formats.ply import read_ply
-from kittishape.ops.nn_np import nn_sq_np
+from kittishape.nn_np import nn_sq_np
 
 FUTURE = 5  # future fidelity looks this many frames ahead
 COLUMNS = ["track_id", "tracklet", "frame", "n_observed", "fidelity_x1e4", "future_frame",

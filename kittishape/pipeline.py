@@ -59,7 +59,7 @@ from kittishape.formats.kitti import TrackRow, format_track_line, read_text
 from kittishape.formats.ply import write_ply
 from kittishape.frames import CropConfig, NormalisedFrame, ScanIndex, normalise_frame
 from kittishape.methods import Completion, CompletionMethod, make_method
-from kittishape.ops.nn_np import chamfer_np
+from kittishape.nn_np import chamfer_np
 from kittishape.tracklets import Tracklet, build_tracklets
 
 FIGURE_THREADS = 2  # threads computing a stream's figures (by tracklet), with overlap

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
+import kittishape.nn_np as nn_np
 import kittishape.ops.knn as knn_mod
-import kittishape.ops.nn_np as nn_np
 from kittishape.datasets.simcars import draw_disturbance
 from kittishape.ops import (
     ball_query,
@@ -216,6 +216,26 @@ def test_chamfer_unbatched_and_identity():
 
 def test_neighbour_kernel_is_built():
     assert nn_np._nn_native is not None, "the neighbour kernel did not build (setup.py)"
+
+
+def test_result_tables_import_no_torch():
+    """The neighbour search of the tables (nn_np, consistency, fidelity) stays torch-free, so
+    ``complete --method accumulate / raw`` never pays torch's import."""
+    import subprocess
+    import sys
+
+    code = ("import sys, kittishape.nn_np, kittishape.consistency, kittishape.fidelity; "
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def test_ops_exports_the_functions():
+    # the submodule kittishape.ops.ball_query must not shadow the function of the same name
+    import kittishape.ops as ops
+    import kittishape.ops.ball_query  # noqa: F401
+
+    assert callable(ops.ball_query) and ops.ball_query is ball_query
 
 
 def awkward_clouds(seed: int) -> list[tuple[np.ndarray, np.ndarray]]:

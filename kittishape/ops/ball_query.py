@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import torch
 
+from kittishape.nn_np import knn_np
 from kittishape.ops.knn import _check_clouds, _knn_dense, _np64, _use_tree, _workers
-from kittishape.ops.nn_np import knn_np
 
 
 def ball_query(centres: torch.Tensor, points: torch.Tensor, radius: float, k: int

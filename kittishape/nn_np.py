@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 try:
-    from kittishape.ops import _nn_native
+    from kittishape import _nn_native
 except ImportError:  # built without a C compiler: the cKDTree path gives the same indices
     _nn_native = None
 
