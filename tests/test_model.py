@@ -214,3 +214,15 @@ def test_fused_kernels_match_torch_on_odd_sizes():
     torch.testing.assert_close(got, want, atol=2e-5, rtol=1e-5)
     with pytest.raises(ValueError, match="out of range"):
         fused_mod.ball_linear_ln_relu(pts, ctr, idx + 30, 0.2, lin, norm)
+
+
+def test_fused_kernels_only_for_plain_fp32_inference():
+    """Training (autograd), autocast and bf16 take the plain layers: the kernels have no
+    backward and compute in float32 only."""
+    x = torch.zeros(2, 3)
+    with torch.no_grad():
+        assert fused_mod.usable(x) == fused_mod._ENABLED
+        assert not fused_mod.usable(x.bfloat16())
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            assert not fused_mod.usable(x)
+    assert not fused_mod.usable(x)  # grad enabled

@@ -16,7 +16,6 @@ from torch import nn
 from kittishape.model.config import ModelConfig
 from kittishape.model.layers import PointMLP
 from kittishape.model.tnet import AlignTNet, FeatureTNet
-from kittishape.ops import fused
 from kittishape.ops.fps import furthest_point_sample, gather_points
 
 
@@ -33,13 +32,6 @@ class ResolutionEncoder(nn.Module):
     def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         f = self.mlp1(points)
         f, m = self.ftnet(f)
-        if fused.usable(f):
-            # mlp2's first layer on [f, g] is W_f f + (W_g g + b): the global feature's part is
-            # one row per cloud, a per-cloud bias, and the concatenation is never built
-            c = f.shape[-1]
-            w = self.mlp2[0].weight
-            g = f.amax(dim=1)
-            return self.mlp2.fused(f, pool=True, bias=g @ w[:, c:].t(), weight0=w[:, :c]), m
         g = f.max(dim=1, keepdim=True).values.expand_as(f)
         return self.mlp2(torch.cat([f, g], dim=-1)).max(dim=1).values, m
 

@@ -14,9 +14,12 @@ class PointMLP(nn.Sequential):
     """Shared per-point MLP: (..., C_in) → (..., C_out), ReLU between (and after, if ``last_act``).
 
     Channels-last Linear layers (not Conv1d) so every layer is one matmul: the fast path for
-    bf16/AMX on CPU. For inference in float32 on the CPU (:func:`kittishape.ops.fused.usable`)
-    each ``Linear → LayerNorm → ReLU`` is one ``torch.mm`` and one fused pass
-    (:mod:`kittishape.ops.fused`); :meth:`pooled` also fuses the max-pool that follows.
+    bf16/AMX on CPU. :meth:`fused` is the inference path of the refiner's local feature, whose
+    first layer and max-pool the fused kernels fold in: each ``Linear → LayerNorm → ReLU`` one
+    ``torch.mm`` and one fused pass (:mod:`kittishape.ops.fused`). Other MLP calls stay on the
+    torch layers: fused there they were measured slower (by 6-17% of a whole step, batch 1-32),
+    and so was the encoder's concatenation folded into a per-cloud bias (no gain beyond noise
+    at batch 1-8).
     """
 
     def __init__(self, widths: tuple[int, ...] | list[int], last_act: bool = True) -> None:
@@ -41,29 +44,12 @@ class PointMLP(nn.Sequential):
             i += 3 if norm is not None else 1
         return out
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x (..., C_in) → (..., C_out)."""
-        if not fused.usable(x):
-            return super().forward(x)
-        return self.fused(x)
-
-    def pooled(self, x: torch.Tensor) -> torch.Tensor:
-        """``self(x).max(dim=-2).values``: (..., P, C_in) → (..., C_out), on the fused path with
-        the max over the P rows of each group fused into the last layer."""
-        if not fused.usable(x):
-            return super().forward(x).max(dim=-2).values
-        return self.fused(x, pool=True)
-
-    def fused(self, x: torch.Tensor, pool: bool = False, bias: torch.Tensor | None = None,
-              weight0: torch.Tensor | None = None, start: int = 0) -> torch.Tensor:
+    def fused(self, x: torch.Tensor, pool: bool = False, start: int = 0) -> torch.Tensor:
         """The fused path (callers check :func:`kittishape.ops.fused.usable`).
 
         Args:
             x: (..., P, C) (``pool``) or (..., C), the input of layer ``start``.
             pool: max over the P rows of each group after the last layer.
-            bias: (G, C_1) a per-group term added to layer ``start``'s output, rows of ``x``
-                in G equal consecutive groups (the encoder's global feature).
-            weight0: layer ``start``'s weight instead of its own (a column slice of it).
             start: skip the layers before this one (a caller ran them).
         """
         lead = x.shape[:-1]
@@ -73,21 +59,14 @@ class PointMLP(nn.Sequential):
         blocks = self.blocks()[start:]
         group = x.shape[-2] if pool else 0
         for i, (lin, norm) in enumerate(blocks):
-            w = weight0 if i == 0 and weight0 is not None else lin.weight
-            b = lin.bias
-            if i == 0 and bias is not None:
-                b = bias if b is None else bias + b
             last = i == len(blocks) - 1
             if norm is None:  # a plain Linear (the last layer, without activation)
-                h = torch.mm(h, w.t())
-                if b is not None:
-                    h = (h.view(b.shape[0] if b.dim() == 2 else 1, -1, h.shape[-1])
-                         + b.view(-1, 1, h.shape[-1])).view_as(h)
+                h = torch.nn.functional.linear(h, lin.weight, lin.bias)
                 continue
             # intermediates (and a pooled layer's rows) in two alternating scratch buffers;
             # what the caller gets is always a fresh tensor
             slot = f"mlp{i % 2}" if pool or not last else None
-            h = fused.ln_relu(fused.mm(h, w, slot), b, norm, group if last else 0)
+            h = fused.ln_relu(fused.mm(h, lin.weight, slot), lin.bias, norm, group if last else 0)
         if pool and blocks[-1][1] is None:
             return h.view(*lead, h.shape[-1]).amax(dim=-2)
         return h.view(*(lead[:-1] if pool else lead), h.shape[-1])

@@ -28,7 +28,7 @@ class AlignTNet(nn.Module):
 
     def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """points (B, N, 3) → R (B, 3, 3), T (B, 3)."""
-        g = self.mlp.pooled(points)
+        g = self.mlp(points).max(dim=1).values
         out = self.head(self.fc(g)).float()
         return rotation_6d_to_matrix(out[:, :6]), out[:, 6:]
 
@@ -48,7 +48,7 @@ class FeatureTNet(nn.Module):
 
     def forward(self, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """feats (B, N, C) → transformed feats (B, N, C) and the matrix (B, C, C)."""
-        m = self.head(self.fc(self.mlp.pooled(feats))).view(-1, self.c, self.c)
+        m = self.head(self.fc(self.mlp(feats).max(dim=1).values)).view(-1, self.c, self.c)
         return feats @ m.to(feats.dtype), m
 
 
