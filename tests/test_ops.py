@@ -25,6 +25,8 @@ from kittishape.ops.fps import _fps_c, _fps_numpy, _fps_torch
 from kittishape.ops.knn import knn_indices_naive, nn_sq_dist_naive
 
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+# the kernel-vs-reference checks; a build without the kernel fails test_fps_kernel_is_built only
+FPS_KERNEL = pytest.mark.skipif(fps_mod._fps_native is None, reason="the FPS kernel is not built")
 
 
 def car(b: int, n: int, seed: int, dtype=torch.float32) -> torch.Tensor:
@@ -317,6 +319,7 @@ def test_fps_kernel_is_built():
     assert fps_mod._fps_native is not None, "the C kernel did not build (setup.py)"
 
 
+@FPS_KERNEL
 @pytest.mark.parametrize("name", FPS_CLOUDS)
 @pytest.mark.parametrize("start", [0, 5])
 def test_fps_kernel_equals_numpy(name, start):
@@ -328,6 +331,7 @@ def test_fps_kernel_equals_numpy(name, start):
                        torch.from_numpy(ref))
 
 
+@FPS_KERNEL
 def test_fps_kernel_threads_change_nothing():
     p = np.concatenate([FPS_CLOUDS["car"], FPS_CLOUDS["lifted 300"], FPS_CLOUDS["random"]])
     one = _fps_c(p, 700, 3, threads=1)
@@ -342,6 +346,7 @@ def test_fps_torch_equals_numpy(name):
                           _fps_numpy(p, 300, 2))
 
 
+@FPS_KERNEL
 def test_fps_sizes_and_tie_rule():
     rng = np.random.default_rng(1)
     for n in (1, 2, 3, 4, 5, 7, 8, 9, 13):  # around the kernel's 4-wide blocks
