@@ -182,7 +182,8 @@ def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, mi
         click.echo(f"{completed} frame(s) of {tracklets} tracklet(s) completed -> "
                    f"{done[0].summary.out_dir}")
     else:
-        click.echo(f"{len(done)} of {len(seqs)} sequence(s) written, {len(result.failed)} "
+        written = len(done) - sum(o.status == "failed" for o in done)
+        click.echo(f"{written} of {len(seqs)} sequence(s) written, {len(result.failed)} "
                    f"failed; {completed} frame(s) of {tracklets} tracklet(s) completed -> {out} "
                    "(summary.csv)")
     if result.failed:
