@@ -182,7 +182,8 @@ def run_online(method: CompletionMethod, frames: list[list[NormalisedFrame]],
                seeds: list[int], batch_size: int = 32
                ) -> Iterator[tuple[int, list[int], list[Completion]]]:
     """Stream tracklets through ``method`` as the pipeline does: batches of ``batch_size``
-    tracklets, frame by frame, one state per tracklet (from ``seeds``).
+    tracklets, frame by frame, one state per tracklet (from ``seeds``); an offline method
+    (``passes`` > 1) sees every frame in its earlier passes and is scored on its last.
 
     Args:
         frames: per tracklet its frames (all of the same length).
@@ -193,6 +194,10 @@ def run_online(method: CompletionMethod, frames: list[list[NormalisedFrame]],
     for lo in range(0, len(frames), batch_size):
         idx = list(range(lo, min(lo + batch_size, len(frames))))
         states = [method.new_state(seeds[k]) for k in idx]
+        for _ in range(method.passes - 1):  # offline: see every tracklet to its end first
+            for t in range(len(frames[lo])):
+                method.step(states, [frames[k][t] for k in idx])
+            method.next_pass(states)
         for t in range(len(frames[lo])):
             yield t, idx, method.step(states, [frames[k][t] for k in idx])
 

@@ -87,8 +87,10 @@ def real_pose_table(root: Path, tracks: str, methods: dict[str, CompletionMethod
         for name, method in methods.items():
             w = getattr(method, "weights", None)  # recorded as the run's weights
             cfg = PipelineConfig(seq=seq, root=str(root), tracks=str(tracks),
-                                 out=str(Path(tmp) / name), method=name, frames=frames, seed=seed,
+                                 out=str(Path(tmp) / name.replace(":", "-")),
+                                 method=name.split(":")[0], frames=frames, seed=seed,
                                  weights=str(w) if w else None,
+                                 offline=bool(getattr(method, "offline", False)),
                                  crop=CropConfig(n_points=n_points))
             summary = CompletionPipeline(cfg, quiet=True, method=method).run()
             m = match_to_labels(pd.read_csv(summary.out_dir / "frames.csv"), labels, max_dist)

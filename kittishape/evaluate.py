@@ -201,10 +201,12 @@ def evaluate(cfg: EvalConfig, quiet: bool = False) -> dict[str, pd.DataFrame]:
     """
     from kittishape.errors import UserError
 
-    unknown = [m for m in cfg.methods if m not in METHODS]
+    unknown = [m for m in cfg.methods if m.split(":")[0] not in METHODS
+               or any(v not in VARIANTS for v in m.split(":")[1:])]
     if unknown:
         raise UserError(f"unknown method(s) {', '.join(unknown)} (choose from "
-                        f"{', '.join(sorted(METHODS))})")
+                        f"{', '.join(sorted(METHODS))}, each optionally with "
+                        f"{', '.join(':' + v for v in VARIANTS)})")
     if cfg.shapes <= 0 and not cfg.meshes and not cfg.real_root:
         raise UserError("nothing to evaluate: --shapes 0 and no --meshes or --real-root")
     if cfg.real_root and not cfg.real_tracks:
@@ -213,6 +215,27 @@ def evaluate(cfg: EvalConfig, quiet: bool = False) -> dict[str, pd.DataFrame]:
         mesh_files(Path(cfg.meshes))  # a wrong folder fails now, not after the ablations
     with torch.no_grad():  # not set_grad_enabled(False): that would outlive the call
         return _evaluate(cfg, quiet)
+
+
+VARIANTS = ("offline", "align2")  # evaluate's method suffixes: temporal:offline, ...
+
+
+def eval_method(spec: str, **kw) -> CompletionMethod:
+    """A method by ``NAME[:VARIANT...]``: ``offline`` (two passes, as ``complete --offline``),
+    ``align2`` (the network's T-Nets run twice), so variants are compared in one table."""
+    from kittishape.errors import UserError
+
+    name, *variants = spec.split(":")
+    method = make_method(name, **kw)
+    for v in variants:
+        attr = {"offline": "offline", "align2": "align_iters"}[v]
+        if not hasattr(method, attr):
+            raise UserError(f"method '{name}' has no variant '{v}'")
+        if v == "offline":
+            method.offline = True
+        else:
+            method.align_iters = method.net.encoder.align_iters = 2
+    return method
 
 
 def _evaluate(cfg: EvalConfig, quiet: bool) -> dict[str, pd.DataFrame]:
@@ -224,7 +247,7 @@ def _evaluate(cfg: EvalConfig, quiet: bool) -> dict[str, pd.DataFrame]:
 
     weights = Path(cfg.weights) if cfg.weights else None
     template = Path(cfg.template) if cfg.template else None
-    methods = {name: make_method(name, weights=weights, template=template)
+    methods = {name: eval_method(name, weights=weights, template=template)
                for name in cfg.methods}
     net = methods.get("temporal")
     if net is None and cfg.ablations and cfg.shapes > 0:

@@ -162,3 +162,27 @@ def test_floor_only_where_the_generator_still_makes_the_stored_car(sim_data, tmp
     notes = []
     assert all(c.gt2 is None for c in procedural_cars(stale, 2, 2, note=notes.append))
     assert "not remade" in notes[0]
+
+
+def test_offline_variants_score_the_second_pass(sim_data, tiny_weights):
+    """``accumulate:offline`` shows the whole tracklet's stack from frame 1 on, so its frame-1
+    shape CD equals the online stack's at the last frame; ``temporal:offline`` differs from
+    online (its second pass starts from the final memory); an unknown variant is one line."""
+    from kittishape.errors import UserError
+
+    t = evaluate(EvalConfig(
+        data=str(sim_data), weights=str(tiny_weights), shapes=2, draws=1, frames=3,
+        ablations=False, errors=("kitti",), batch_size=4,
+        methods=("temporal", "temporal:offline", "accumulate", "accumulate:offline")),
+        quiet=True)
+    rec = t["errors_records"]
+    def cd(method: str, frame: int) -> np.ndarray:
+        r = rec[(rec.method == method) & (rec.frame == frame)].sort_values("car")
+        return r.shape_cd.to_numpy()
+    # the stacks hold the same points; their 2048-point resamples differ by the draw
+    np.testing.assert_allclose(cd("accumulate:offline", 1), cd("accumulate", 3), rtol=0.25)
+    assert (cd("accumulate:offline", 1) < 0.8 * cd("accumulate", 1)).all()
+    assert not np.allclose(cd("temporal:offline", 2), cd("temporal", 2))
+    with pytest.raises(UserError, match="no variant"):
+        evaluate(EvalConfig(data=str(sim_data), shapes=1, draws=1, frames=2, ablations=False,
+                            errors=("kitti",), methods=("raw:align2",)), quiet=True)
