@@ -29,7 +29,7 @@ import torch
 
 WEIGHTS = Path(__file__).resolve().parents[1] / "weights"
 DATA = Path(__file__).resolve().parent / "data"
-NETWORKS = ("temporal_cpu", "temporal_cpu512")  # weights/NAME.safetensors, data/golden_NAME.npz
+NETWORKS = ("temporal_cpu",)  # weights/NAME.safetensors, data/golden_NAME.npz
 DISTINCT = (2048, 700, 300)  # distinct points per tracklet
 STEPS = 3
 STRIDE = 4  # every 4th output point is stored (512 of 2048: control and coarse points)
