@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 
 from kittishape.errors import UserError
-from kittishape.methods import METHODS
+from kittishape.methods import METHODS, VARIANTS
 from kittishape.model.config import PRESETS
 
 
@@ -435,13 +435,18 @@ def train(stage, data, run_dir, steps, batch_size, lr, preset, kind, error, fram
     click.echo(f"stage {stage} weights -> {out}")
 
 
-def _csv_choice(allowed):
-    """A click callback for comma-separated values from ``allowed`` (order kept, no repeats)."""
+def _csv_choice(allowed, variants: tuple[str, ...] = ()):
+    """A click callback for comma-separated values from ``allowed``, each optionally with
+    ``:VARIANT`` suffixes (order kept, no repeats)."""
     def parse(_ctx, _param, value: str) -> tuple[str, ...]:
         items = [v.strip() for v in value.split(",") if v.strip()]
-        bad = [v for v in items if v not in allowed]
+        bad = [v for v in items if v.split(":")[0] not in allowed
+               or any(x not in variants for x in v.split(":")[1:])]
         if bad or not items:
-            raise click.BadParameter(f"expected a comma-separated list of {', '.join(allowed)}")
+            raise click.BadParameter(
+                f"expected a comma-separated list of {', '.join(allowed)}"
+                + (f" (each optionally with {', '.join(':' + x for x in variants)})"
+                   if variants else ""))
         return tuple(dict.fromkeys(items))
     return parse
 
@@ -467,7 +472,9 @@ def _csv_choice(allowed):
               callback=_csv_choice(("none", "kitti", "paper")),
               help="Pose-error models of the decomposed tables (comma-separated).")
 @click.option("--method", "methods", default=",".join(METHODS), show_default=True,
-              callback=_csv_choice(tuple(METHODS)), help="Methods compared (comma-separated).")
+              callback=_csv_choice(tuple(METHODS), VARIANTS),
+              help="Methods compared (comma-separated); NAME:offline scores the second pass "
+                   "of an offline method, temporal:align2 runs the T-Nets twice.")
 @click.option("--ablations/--no-ablations", default=True, show_default=True,
               help="The paper's tables (ablations, alignment, input counts).")
 @click.option("--real-root", type=click.Path(path_type=Path), default=None,

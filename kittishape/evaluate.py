@@ -44,7 +44,7 @@ from kittishape.eval_errors import (
 from kittishape.eval_real import real_pose_table
 from kittishape.frames import CropConfig
 from kittishape.loss.emd import emd_corresponding
-from kittishape.methods import METHODS, CompletionMethod, make_method
+from kittishape.methods import METHODS, VARIANTS, CompletionMethod, make_method
 from kittishape.methods.temporal import TemporalMethod
 from kittishape.model.network import TrackState
 from kittishape.ops.chamfer import chamfer_distance
@@ -215,9 +215,6 @@ def evaluate(cfg: EvalConfig, quiet: bool = False) -> dict[str, pd.DataFrame]:
         mesh_files(Path(cfg.meshes))  # a wrong folder fails now, not after the ablations
     with torch.no_grad():  # not set_grad_enabled(False): that would outlive the call
         return _evaluate(cfg, quiet)
-
-
-VARIANTS = ("offline", "align2")  # evaluate's method suffixes: temporal:offline, ...
 
 
 def eval_method(spec: str, **kw) -> CompletionMethod:

@@ -72,6 +72,11 @@ METHODS: dict[str, Callable[[MethodOptions], CompletionMethod]] = {
 }
 
 
+# evaluate's method suffixes (NAME:VARIANT): offline = two passes, scored on the second, as
+# `complete --offline`; align2 = the network's T-Nets applied twice
+VARIANTS = ("offline", "align2")
+
+
 def make_method(name: str, n_out: int = 2048, weights: Path | None = None,
                 precision: str = "fp32", device: str = "cpu", template: Path | None = None
                 ) -> CompletionMethod:
@@ -84,4 +89,4 @@ def make_method(name: str, n_out: int = 2048, weights: Path | None = None,
                                template=template))
 
 
-__all__ = ["METHODS", "Completion", "CompletionMethod", "MethodOptions", "make_method"]
+__all__ = ["METHODS", "VARIANTS", "Completion", "CompletionMethod", "MethodOptions", "make_method"]
