@@ -29,7 +29,7 @@ import torch
 
 WEIGHTS = Path(__file__).resolve().parents[1] / "weights"
 DATA = Path(__file__).resolve().parent / "data"
-NETWORKS = ("temporal_cpu",)  # weights/NAME.safetensors, data/golden_NAME.npz
+NETWORKS = ("temporal_cpu", "temporal_cpu512")  # weights/NAME.safetensors, data/golden_NAME.npz
 DISTINCT = (2048, 700, 300)  # distinct points per tracklet
 STEPS = 3
 STRIDE = 4  # every 4th output point is stored (512 of 2048: control and coarse points)
@@ -38,7 +38,8 @@ TOL = 1e-4  # max |Δ| of a point coordinate, normalised units
 
 def golden_input(n: int = 2048) -> np.ndarray:
     """(STEPS, B, n, 3) float32: noisy samples of the visible faces of a car-sized box, moving a
-    little, lifted to n points by random repeats as ``frames.resample`` does."""
+    little, lifted to n points by random repeats as ``frames.resample`` does (distinct points:
+    DISTINCT for n = 2048, the same shares of n otherwise)."""
     half = np.array([0.438, 0.175, 0.164])  # a 4.0 × 1.6 × 1.5 m car at diagonal 1
     rs = np.random.RandomState(7)  # the legacy generator: its stream is frozen across NumPy
     out = np.empty((STEPS, len(DISTINCT), n, 3), np.float32)
@@ -46,7 +47,7 @@ def golden_input(n: int = 2048) -> np.ndarray:
         ang = np.deg2rad(4.0 * t - 3.0)
         rot = np.array([[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]])
         shift = np.array([0.01 * t, -0.02 + 0.005 * t, 0.003 * t])
-        for b, k in enumerate(DISTINCT):
+        for b, k in enumerate(k * n // 2048 for k in DISTINCT):  # the same shares of n
             p = rs.uniform(-1, 1, (k, 3)) * half
             face = rs.randint(0, 3, k)  # rear, left side, roof
             p[face == 0, 0] = half[0]

@@ -13,7 +13,7 @@ from kittishape.frames import NormalisedFrame
 from kittishape.methods.base import Completion, CompletionMethod
 from kittishape.model.network import TemporalCompletionNet, TrackState
 
-WEIGHTS_NAME = "temporal_cpu.safetensors"
+WEIGHTS_NAME = "temporal_cpu512.safetensors"
 
 
 def default_weights() -> Path:
