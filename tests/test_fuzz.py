@@ -213,9 +213,10 @@ def _pcd_samples() -> tuple[bytes, bytes]:
         text = b"\n".join(head + lines[k:k + 12]) + b"\n"
     else:
         text = _sample(write_pcd, "c.pcd")
-    head = text[: text.index(b"DATA")] + b"DATA binary\n"
+    head = [ln.split(b" ")[0] + b" 5" if ln.startswith((b"WIDTH", b"POINTS")) else ln
+            for ln in text[: text.index(b"DATA")].split(b"\n")]  # whatever the text's count
     pts = np.random.default_rng(1).normal(size=(5, 3)).astype("<f4")
-    return text, head.replace(b"12", b"5") + pts.tobytes()
+    return text, b"\n".join(head) + b"DATA binary\n" + pts.tobytes()
 
 
 PCD_ASCII, PCD_BINARY = _pcd_samples()
