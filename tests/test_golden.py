@@ -37,27 +37,13 @@ TOL = 1e-4  # max |Δ| of a point coordinate, normalised units
 
 
 def golden_input(n: int = 2048) -> np.ndarray:
-    """(STEPS, B, n, 3) float32: noisy samples of the visible faces of a car-sized box, moving a
-    little, lifted to n points by random repeats as ``frames.resample`` does (distinct points:
-    DISTINCT for n = 2048, the same shares of n otherwise)."""
-    half = np.array([0.438, 0.175, 0.164])  # a 4.0 × 1.6 × 1.5 m car at diagonal 1
-    rs = np.random.RandomState(7)  # the legacy generator: its stream is frozen across NumPy
-    out = np.empty((STEPS, len(DISTINCT), n, 3), np.float32)
-    for t in range(STEPS):
-        ang = np.deg2rad(4.0 * t - 3.0)
-        rot = np.array([[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]])
-        shift = np.array([0.01 * t, -0.02 + 0.005 * t, 0.003 * t])
-        for b, k in enumerate(k * n // 2048 for k in DISTINCT):  # the same shares of n
-            p = rs.uniform(-1, 1, (k, 3)) * half
-            face = rs.randint(0, 3, k)  # rear, left side, roof
-            p[face == 0, 0] = half[0]
-            p[face == 1, 1] = -half[1]
-            p[face == 2, 2] = half[2]
-            p += 0.003 * rs.standard_normal((k, 3))  # range noise
-            p = p @ rot.T + shift
-            lift = np.concatenate([np.arange(k), rs.randint(0, k, n - k)]) if k < n else None
-            out[t, b] = p if lift is None else p[lift]
-    return out
+    """(STEPS, B, n, 3) float32: ``kittishape.bench.fixed_input`` (noisy samples of the visible
+    faces of a car-sized box, moving a little, lifted to n points by random repeats as
+    ``frames.resample`` does); distinct points DISTINCT for n = 2048, the same shares of n
+    otherwise."""
+    from kittishape.bench import fixed_input
+
+    return fixed_input(n, STEPS, tuple(k * n // 2048 for k in DISTINCT))
 
 
 def run_golden(name: str) -> dict[str, np.ndarray]:
