@@ -25,6 +25,38 @@
 #define HAVE_AVX2_PATH 1
 #endif
 
+/* Across SIMD lanes: the largest value, and of equal values the smallest index. */
+static inline void reduce_lanes(const float *lv, const int32_t *li, int lanes, float *best,
+                                Py_ssize_t *best_i)
+{
+    for (int l = 0; l < lanes; l++) {
+        if (lv[l] > *best || (lv[l] == *best && li[l] < *best_i)) {
+            *best = lv[l];
+            *best_i = li[l];
+        }
+    }
+}
+
+/* The scalar loop from point i on (the tail after the SIMD lanes, or all points): the tail has
+ * larger indices, so strictly greater keeps the first maximum. Returns the next index. */
+static inline Py_ssize_t fps_tail(const float *x, const float *y, const float *z, Py_ssize_t n,
+                                  Py_ssize_t i, float cx, float cy, float cz, float *dist,
+                                  float best, Py_ssize_t best_i)
+{
+    for (; i < n; i++) {
+        const float dx = x[i] - cx, dy = y[i] - cy, dz = z[i] - cz;
+        float d = dx * dx + dy * dy;
+        d = d + dz * dz;
+        const float m = dist[i] < d ? dist[i] : d;
+        dist[i] = m;
+        if (m > best) {
+            best = m;
+            best_i = i;
+        }
+    }
+    return best_i;
+}
+
 #ifdef HAVE_AVX2_PATH
 /* The same loop on 8 lanes (AVX2, chosen at run time): the same float32 operations in the same
  * order per point (no FMA: the avx2 target does not include it), the same first-maximum rule
@@ -65,25 +97,9 @@ __attribute__((target("avx2"))) static void fps_cloud_avx2(
             int32_t li[8];
             _mm256_storeu_ps(lv, bv);
             _mm256_storeu_si256((__m256i *)li, bi);
-            for (int l = 0; l < 8; l++) {
-                if (lv[l] > best || (lv[l] == best && li[l] < best_i)) {
-                    best = lv[l];
-                    best_i = li[l];
-                }
-            }
+            reduce_lanes(lv, li, 8, &best, &best_i);
         }
-        for (; i < n; i++) {
-            const float dx = x[i] - cx, dy = y[i] - cy, dz = z[i] - cz;
-            float d = dx * dx + dy * dy;
-            d = d + dz * dz;
-            const float m = dist[i] < d ? dist[i] : d;
-            dist[i] = m;
-            if (m > best) {
-                best = m;
-                best_i = i;
-            }
-        }
-        cur = best_i;
+        cur = fps_tail(x, y, z, n, i, cx, cy, cz, dist, best, best_i);
     }
 }
 #endif
@@ -125,27 +141,10 @@ static void fps_cloud(const float *x, const float *y, const float *z, Py_ssize_t
             int32_t li[4];
             _mm_storeu_ps(lv, bv);
             _mm_storeu_si128((__m128i *)li, bi);
-            /* across lanes: the largest value, and of equal values the smallest index */
-            for (int l = 0; l < 4; l++) {
-                if (lv[l] > best || (lv[l] == best && li[l] < best_i)) {
-                    best = lv[l];
-                    best_i = li[l];
-                }
-            }
+            reduce_lanes(lv, li, 4, &best, &best_i);
         }
 #endif
-        for (; i < n; i++) { /* the tail has larger indices: strictly greater keeps the first */
-            const float dx = x[i] - cx, dy = y[i] - cy, dz = z[i] - cz;
-            float d = dx * dx + dy * dy;
-            d = d + dz * dz;
-            const float m = dist[i] < d ? dist[i] : d;
-            dist[i] = m;
-            if (m > best) {
-                best = m;
-                best_i = i;
-            }
-        }
-        cur = best_i;
+        cur = fps_tail(x, y, z, n, i, cx, cy, cz, dist, best, best_i);
     }
 }
 
