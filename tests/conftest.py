@@ -122,3 +122,18 @@ def sim_data(tmp_path_factory) -> Path:
     write_split(root, "train", 3)
     write_split(root, "test", 2)
     return root
+
+
+@pytest.fixture(scope="session")
+def small_weights(tmp_path_factory) -> Path:
+    """A seeded, untrained network of the pipeline tests' SMALL config, saved once."""
+    import torch
+
+    from kittishape.model.io import save_weights
+    from kittishape.model.network import TemporalCompletionNet
+    from tests.test_temporal_pipeline import SMALL
+
+    torch.manual_seed(0)
+    p = tmp_path_factory.mktemp("w") / "small.safetensors"
+    save_weights(TemporalCompletionNet(SMALL), p, {"stage": 0})
+    return p

@@ -13,15 +13,12 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-import torch
 from click.testing import CliRunner
 
 from cli.main import cli
 from kittishape.batch import BatchOptions, parse_seqs, run_batch
 from kittishape.errors import UserError
 from kittishape.frames import CropConfig
-from kittishape.model.io import save_weights
-from kittishape.model.network import TemporalCompletionNet
 from kittishape.pipeline import PipelineConfig
 from tests.conftest import make_sequence
 
@@ -50,16 +47,6 @@ def sim_root(tmp_path_factory) -> Path:
     simulate_sequence(root, 1, n_frames=3, n_cars=2, seed=0)
     simulate_sequence(root, 2, n_frames=2, n_cars=2, seed=1)
     return root
-
-
-@pytest.fixture(scope="module")
-def small_weights(tmp_path_factory) -> Path:
-    from tests.test_temporal_pipeline import SMALL
-
-    torch.manual_seed(0)
-    p = tmp_path_factory.mktemp("w") / "small.safetensors"
-    save_weights(TemporalCompletionNet(SMALL), p, {"stage": 0})
-    return p
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from click.testing import CliRunner
 
 from cli.main import cli
@@ -17,8 +16,6 @@ from kittishape.consistency import consistency_table
 from kittishape.fidelity import fidelity_table
 from kittishape.formats.kitti import TrackRow
 from kittishape.frames import CropConfig, ScanIndex, crop_box, normalise_frame
-from kittishape.model.io import save_weights
-from kittishape.model.network import TemporalCompletionNet
 from kittishape.pipeline import CompletionPipeline
 from tests.conftest import make_sequence
 
@@ -41,13 +38,8 @@ def stream_root(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def weights(tmp_path_factory) -> Path:
-    from tests.test_temporal_pipeline import SMALL
-
-    torch.manual_seed(0)
-    p = tmp_path_factory.mktemp("w") / "small.safetensors"
-    save_weights(TemporalCompletionNet(SMALL), p, {"stage": 0})
-    return p
+def weights(small_weights) -> Path:
+    return small_weights
 
 
 def _complete(root: Path, out: Path, method: str, weights: Path, *extra) -> dict[str, bytes]:

@@ -13,23 +13,11 @@ import statistics
 import time
 from collections.abc import Callable
 
-import numpy as np
 import torch
 
 from kittishape.ops import ball_query, chamfer_distance, furthest_point_sample, knn_indices
 from kittishape.ops.chamfer import chamfer_np
-
-
-def car_cloud(b: int, n: int, seed: int) -> torch.Tensor:
-    """(b, n, 3) float32 points on three faces of a 4.0 × 1.6 × 1.5 m box at diagonal 1."""
-    rng = np.random.default_rng(seed)
-    half = np.array([0.438, 0.175, 0.164])
-    p = rng.uniform(-1, 1, (b, n, 3)) * half
-    face = rng.integers(0, 3, (b, n))
-    for f, sign in ((0, 1), (1, -1), (2, 1)):
-        p[..., f][face == f] = sign * half[f]
-    p += 0.003 * rng.standard_normal(p.shape)
-    return torch.as_tensor(p, dtype=torch.float32)
+from tests.test_ops import car as car_cloud  # the tests' car-like clouds
 
 
 def timeit(fn: Callable[[], object], reps: int) -> float:
