@@ -420,12 +420,15 @@ def make_data(out, n_train, n_val, n_test, seed, workers, dense, quiet) -> None:
 @click.option("--until", type=click.IntRange(1), default=None,
               help="Stop after this step (checkpointed; rerun to go on). The learning-rate "
               "schedule still spans --steps.")
+@click.option("--rot-weight", type=click.FloatRange(0), default=1.0, show_default=True,
+              help="Weight of the direct rotation loss ||R - R*||_F^2 on the alignment T-Nets "
+              "(stages 1 and 3; 0: the EMD on aligned points alone, as the paper).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--quiet", "-q", is_flag=True)
 def train(stage, data, run_dir, steps, batch_size, lr, preset, kind, error, frames, precision,
-          init, device, until, seed, quiet) -> None:
+          init, device, until, rot_weight, seed, quiet) -> None:
     """Train one stage of the temporal completion network (resumes from RUN/stageK.ckpt)."""
-    from kittishape.train import TrainConfig
+    from kittishape.train import LossWeights, TrainConfig
     from kittishape.train import train as run_train
 
     if init is None and stage > 1:
@@ -438,7 +441,7 @@ def train(stage, data, run_dir, steps, batch_size, lr, preset, kind, error, fram
                                 error=error, frames=frames, precision=precision, seed=seed,
                                 init=str(init) if init else None, device=device,
                                 until=until),
-                    quiet=quiet)
+                    LossWeights(rot=rot_weight), quiet=quiet)
     click.echo(f"stage {stage} weights -> {out}")
 
 

@@ -219,17 +219,20 @@ def evaluate(cfg: EvalConfig, quiet: bool = False) -> dict[str, pd.DataFrame]:
 
 def eval_method(spec: str, **kw) -> CompletionMethod:
     """A method by ``NAME[:VARIANT...]``: ``offline`` (two passes, as ``complete --offline``),
-    ``align2`` (the network's T-Nets run twice), so variants are compared in one table."""
+    ``align2`` (the network's T-Nets run twice), ``icp`` (each alignment refined by ICP onto
+    the coarse completion), so variants are compared in one table."""
     from kittishape.errors import UserError
 
     name, *variants = spec.split(":")
     method = make_method(name, **kw)
     for v in variants:
-        attr = {"offline": "offline", "align2": "align_iters"}[v]
+        attr = {"offline": "offline", "align2": "align_iters", "icp": "pose_refine"}[v]
         if not hasattr(method, attr):
             raise UserError(f"method '{name}' has no variant '{v}'")
         if v == "offline":
             method.offline = True
+        elif v == "icp":
+            method.pose_refine = True
         else:
             method.align_iters = method.net.encoder.align_iters = 2
     return method

@@ -44,6 +44,10 @@ class LossWeights:
     temporal: float = 50.0  # CD between consecutive frames' outputs (stage 3)
     emd_res_weights: tuple[float, ...] = (3.0, 1.0, 1.0)
     huber_delta: float = 2.0
+    rot: float = 1.0  # ‖R − R*‖²_F on every alignment T-Net's rotation (see docs/design.md)
+
+
+LOG_TERMS = ("emd", "huber", "rot", "cd_r", "cd_f", "lap", "temporal")  # loss.csv's terms
 
 
 @dataclass
@@ -87,6 +91,10 @@ def frame_losses(out, batch: dict, t: int, w: LossWeights,
         terms["emd"] = w.alpha * emd
         terms["huber"] = sum(translation_huber(tr, batch["trans"][:, t], w.huber_delta).mean()
                              for tr in out.enc.trans)
+        if w.rot:
+            rot_gt = batch["rot"][:, t].float()
+            terms["rot"] = w.rot * sum(((r.float() - rot_gt) ** 2).sum(dim=(1, 2)).mean()
+                                       for r in out.enc.rot)
         terms["cd_r"] = w.beta * chamfer_distance(out.coarse, gt).mean()
         terms["feat_reg"] = w.feat_reg * sum(orthogonality_penalty(m).mean()
                                              for m in out.enc.feat_transforms)
@@ -166,12 +174,14 @@ def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = 
                         n_points=net.cfg.n_points, kind=cfg.kind, seed=cfg.seed,
                         error=cfg.error)
     log_path = run / "loss.csv"
-    new_log = not log_path.is_file()
+    columns = ["stage", "step", "loss", *LOG_TERMS, "lr", "seconds"]
+    if log_path.is_file():  # a resumed run keeps its log's columns (older logs lack "rot")
+        with open(log_path, newline="") as f:
+            columns = next(csv.reader(f), columns)
     log = open(log_path, "a", newline="")
-    writer = csv.writer(log)
-    if new_log:
-        writer.writerow(["stage", "step", "loss", "emd", "huber", "cd_r", "cd_f", "lap",
-                         "temporal", "lr", "seconds"])
+    writer = csv.DictWriter(log, columns, extrasaction="ignore")
+    if log_path.stat().st_size == 0:
+        writer.writeheader()
     t_start = time.perf_counter() - elapsed
     last = min(cfg.steps, cfg.until) if cfg.until is not None else cfg.steps
     bar = progress.Steps(last, step, f"stage {cfg.stage}", quiet)
@@ -192,11 +202,8 @@ def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = 
             el = time.perf_counter() - t_start
             terms = {k: float(v.detach()) for k, v in terms.items()}
             loss = float(loss.detach())
-            row = [cfg.stage, step, loss] + [
-                terms[k] if k in terms else "" for k in
-                ("emd", "huber", "cd_r", "cd_f", "lap", "temporal")] + [sched.get_last_lr()[0],
-                                                                        round(el, 1)]
-            writer.writerow(row)
+            writer.writerow({"stage": cfg.stage, "step": step, "loss": loss, **terms,
+                             "lr": sched.get_last_lr()[0], "seconds": round(el, 1)})
             log.flush()
             if not quiet:
                 progress.note(f"stage {cfg.stage} step {step}/{cfg.steps} loss {loss:.4f} "

@@ -140,3 +140,27 @@ def test_baselines_run_in_the_pipeline(tiny_root: Path, tmp_path: Path, method: 
         assert shift.max() < 1e-6
     else:  # registered uniform-random crops: corrected, but not far
         assert shift.max() < 0.5
+
+
+def test_accumulate_stack_is_the_last_crops_within_the_budget():
+    """The append-only stack holds exactly the newest crops that fit ``max_points`` (oldest
+    dropped first), across buffer growth and compaction, and samples from them."""
+    from types import SimpleNamespace
+
+    from kittishape.methods.accumulate import AccumulateMethod
+
+    rng = np.random.default_rng(3)
+    method = AccumulateMethod(n_out=256, max_points=3000)
+    mem = method.new_state(0)
+    crops = []
+    for _ in range(40):
+        obs = rng.normal(size=(int(rng.integers(1, 900)), 3)).astype(np.float32)
+        crops.append(obs.astype(np.float64) * 2.0)
+        out = method.step([mem], [SimpleNamespace(observed=obs, scale=2.0)])[0]
+        keep = list(crops)
+        while sum(map(len, keep)) > 3000 and len(keep) > 1:
+            keep.pop(0)
+        np.testing.assert_array_equal(mem.stack, np.concatenate(keep))
+        assert out.points.shape == (256, 3)  # drawn from the live stack only, rescaled
+        live = (np.concatenate(keep)[:, 0] / 2.0).astype(np.float32)
+        assert np.isin(out.points[:, 0], live).all()

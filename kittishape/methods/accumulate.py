@@ -8,6 +8,7 @@ is the tracker's pose error, which accumulates.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -18,10 +19,41 @@ from kittishape.methods.base import Completion, CompletionMethod
 
 @dataclass
 class _Memory:
+    """The stack: metric object-frame crops appended to one buffer, oldest first.
+
+    ``buf[start:end]`` is the live stack (a view, never concatenated per frame); ``sizes`` the
+    live crops' point counts, oldest first, so the oldest can be dropped by moving ``start``.
+    """
+
     rng: np.random.Generator
-    clouds: list[np.ndarray] = field(default_factory=list)  # metric object-frame crops
-    n_total: int = 0
+    buf: np.ndarray = field(default_factory=lambda: np.empty((0, 3)))
+    start: int = 0
+    end: int = 0
+    sizes: deque = field(default_factory=deque)
     frozen: bool = False  # offline second pass: the whole tracklet is in memory
+
+    @property
+    def n_total(self) -> int:
+        return self.end - self.start
+
+    @property
+    def stack(self) -> np.ndarray:
+        return self.buf[self.start:self.end]
+
+    def append(self, pts: np.ndarray) -> None:
+        k = len(pts)
+        if self.end + k > len(self.buf):  # compact to the front, growing where needed
+            live = self.n_total
+            cap = max(len(self.buf), 2 * (live + k), 1024)
+            new = np.empty((cap, 3))
+            new[:live] = self.stack
+            self.buf, self.start, self.end = new, 0, live
+        self.buf[self.end:self.end + k] = pts
+        self.end += k
+        self.sizes.append(k)
+
+    def drop_oldest(self) -> None:
+        self.start += self.sizes.popleft()
 
 
 class AccumulateMethod(CompletionMethod):
@@ -55,10 +87,11 @@ class AccumulateMethod(CompletionMethod):
         out = []
         for mem, f in zip(states, frames):
             if not mem.frozen:
-                mem.clouds.append(f.observed.astype(np.float64) * f.scale)
-                mem.n_total += len(f.observed)
-                while mem.n_total > self.max_points and len(mem.clouds) > 1:
-                    mem.n_total -= len(mem.clouds.pop(0))
-            fused = np.concatenate(mem.clouds) / f.scale
-            out.append(Completion(points=resample(fused, self.n_out, mem.rng).astype(np.float32)))
+                mem.append(f.observed.astype(np.float64) * f.scale)
+                while mem.n_total > self.max_points and len(mem.sizes) > 1:
+                    mem.drop_oldest()
+            # sample the metric stack, then scale the samples: the same numbers as scaling
+            # the whole stack first, without a copy of it per frame
+            pts = resample(mem.stack, self.n_out, mem.rng) / f.scale
+            out.append(Completion(points=pts.astype(np.float32)))
         return out

@@ -33,6 +33,8 @@ class TemporalMethod(CompletionMethod):
         align_iters: T-Net passes (>1: each T-Net re-aligns its own output; see the encoder).
         offline: two passes over each tracklet; in the second every frame starts from the
             tracklet's final memory (its whole past and future) instead of its running memory.
+        pose_refine: refine each alignment by ICP of the input onto the decoder's coarse
+            completion (:mod:`kittishape.registration`); the shapes are unchanged.
         pad_to: run every batch at this many rows (dummy rows discarded). Matrix products round
             differently at different row counts, so without it a tracklet's output would depend
             in its last bits on how many tracklets happen to share its batch (and a resumed run,
@@ -47,8 +49,8 @@ class TemporalMethod(CompletionMethod):
     def __init__(self, net: TemporalCompletionNet, info: dict | None = None,
                  precision: str = "fp32", device: str = "cpu", refine: bool = True,
                  temporal: bool = True, weights: Path | None = None,
-                 align_iters: int = 1, pad_to: int | None = None, offline: bool = False
-                 ) -> None:
+                 align_iters: int = 1, pad_to: int | None = None, offline: bool = False,
+                 pose_refine: bool = False) -> None:
         self.precision, self.device = precision, torch.device(device)
         self.dtype = torch.bfloat16 if precision == "bf16" else torch.float32
         self.net = net.to(self.device, self.dtype).eval()
@@ -60,6 +62,7 @@ class TemporalMethod(CompletionMethod):
         self.net.encoder.align_iters = align_iters
         self.pad_to = pad_to
         self.offline = offline
+        self.pose_refine = pose_refine
 
     @property
     def passes(self) -> int:
@@ -81,7 +84,7 @@ class TemporalMethod(CompletionMethod):
     def config(self) -> dict:
         return {"method": self.name, "weights": str(self.weights), "refine": self.refine,
                 "temporal": self.temporal, "align_iters": self.align_iters,
-                "offline": self.offline,
+                "offline": self.offline, "pose_refine": self.pose_refine,
                 "model": self.net.cfg.to_dict(),
                 "trained": {k: self.info.get(k) for k in ("stage", "steps", "date")}}
 
@@ -116,4 +119,12 @@ class TemporalMethod(CompletionMethod):
         pts = out.final.float().cpu().numpy()
         rot = out.rotation.double().cpu().numpy()
         tr = out.translation.double().cpu().numpy()
+        if self.pose_refine:
+            from kittishape.registration import refine_pose
+
+            src = x[:b].float().cpu().numpy()
+            coarse = out.coarse[:b].float().cpu().numpy()
+            for i in range(b):  # the lifted input repeats points: ICP needs each once
+                rot[i], tr[i], _ = refine_pose(np.unique(src[i], axis=0), coarse[i], rot[i],
+                                               tr[i])
         return [Completion(points=pts[i], rotation=rot[i], translation=tr[i]) for i in range(b)]
