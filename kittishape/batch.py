@@ -172,7 +172,8 @@ def cached_method(cfg: PipelineConfig) -> CompletionMethod:
     global _LOADS
     weights, sha = resolve_weights(cfg)
     # everything load_method reads: a cached method must behave as a fresh one would
-    key = (cfg.method, str(weights), sha, cfg.precision, cfg.n_out, cfg.batch_size, cfg.offline)
+    key = (cfg.method, str(weights), sha, cfg.precision, cfg.n_out, cfg.batch_size, cfg.offline,
+           cfg.pose_refine)
     with _METHODS_LOCK:
         m = _METHODS.get(key)
         if m is None:

@@ -252,7 +252,9 @@ def _evaluate(cfg: EvalConfig, quiet: bool) -> dict[str, pd.DataFrame]:
     net = methods.get("temporal")
     if net is None and cfg.ablations and cfg.shapes > 0:
         net = TemporalMethod.from_weights(weights)
-    n_points = net.net.cfg.n_points if isinstance(net, TemporalMethod) else CropConfig().n_points
+    # the input size of the network, whichever variant of it runs (temporal:icp alone too)
+    nets = [m for m in [net, *methods.values()] if isinstance(m, TemporalMethod)]
+    n_points = nets[0].net.cfg.n_points if nets else CropConfig().n_points
     tables: dict[str, pd.DataFrame] = {}
     if cfg.ablations and cfg.shapes > 0:
         tables.update(_ablation_tables(cfg, net, {k: m for k, m in methods.items()

@@ -93,6 +93,7 @@ class PipelineConfig:
     n_out: int = 2048
     precision: str = "fp32"
     offline: bool = False  # every frame's output draws on the whole tracklet (two passes)
+    pose_refine: bool = True  # temporal: ICP of each crop onto its coarse completion
     crop: CropConfig = field(default_factory=CropConfig)
 
     def identity(self, weights_sha256: str | None = None) -> dict[str, Any]:
@@ -111,6 +112,7 @@ class PipelineConfig:
             d.pop("batch_size")
         d["weights"] = weights_sha256 if temporal else None
         d["precision"] = self.precision if temporal else None
+        d["pose_refine"] = self.pose_refine if temporal else None
         d["frames"] = list(d["frames"]) if d["frames"] else None
         d["classes"] = list(d["classes"])
         return d
@@ -145,6 +147,8 @@ def load_method(cfg: PipelineConfig) -> CompletionMethod:
     method = make_method(cfg.method, cfg.n_out, w, cfg.precision)
     if hasattr(method, "pad_to"):  # the network: fixed-size batches, bit-exact outputs
         method.pad_to = cfg.batch_size
+    if hasattr(method, "pose_refine"):
+        method.pose_refine = cfg.pose_refine
     if cfg.offline:
         if not hasattr(method, "offline"):
             raise UserError(f"--offline: method '{cfg.method}' has no offline mode (temporal "
@@ -680,7 +684,8 @@ class CompletionPipeline:
         df = pd.DataFrame(recs, columns=FRAME_COLUMNS)
         if len(df):
             df = df.sort_values(["frame", "track_id", "tracklet"], kind="stable")
-        atomic_write_text(self.out_dir / "frames.csv", df.to_csv(index=False, float_format="%.6g"))
+        # 9 digits: the alignment columns must give back the poses the figures were taken with
+        atomic_write_text(self.out_dir / "frames.csv", df.to_csv(index=False, float_format="%.9g"))
         # the figures the stream kept on the records (the PLYs only for older records)
         cons = consistency_table(self.out_dir, df, by_tracklet)
         atomic_write_text(self.out_dir / "consistency.csv",

@@ -7,10 +7,14 @@ T-Net's pose) measures and removes that residual. P_r, not the refined P_f: P_f 
 aligned input itself (its control points), onto which ICP would stay where it started.
 
 A car on the road is upright. Where the T-Net finds the input upright (tilt below
-``tilt_gate_deg``) only yaw and translation are refined and the T-Net's roll and pitch are kept:
-a full 6-DoF registration onto an approximate shape adds ~1.5° of spurious tilt to an upright
-car (measured, docs/design.md). Corrections beyond ``max_rot_deg`` / ``max_shift`` are refused
-(the T-Net's pose is kept): ICP onto a wrong shape can slide.
+``tilt_gate_deg``) ICP runs about z only (yaw and translation), and only its yaw is kept, applied
+about the T-Net's centre, with the T-Net's roll and pitch: a full 6-DoF registration onto an
+approximate shape adds ~1.5° of spurious tilt to an upright car, and its shift follows the
+completion's extent (a completion 10 cm short moves the centre 5 cm), which made the centre
+worse on the real meshes and on real KITTI while the yaw got better everywhere (measured,
+docs/design.md). A tilted input (the paper's disturbance) is registered in 6 DoF, centre
+included. Corrections beyond ``max_rot_deg`` / ``max_shift`` are refused (the T-Net's pose is
+kept): ICP onto a wrong shape can slide.
 """
 
 from __future__ import annotations
@@ -88,6 +92,8 @@ def refine_pose(source: np.ndarray, target: np.ndarray, rot: np.ndarray, trans: 
         moved = np.sqrt(np.mean(((y @ dr.T + dt) - y) ** 2))
         if moved < cfg.tol:
             break
+    if upright:  # keep the T-Net's centre: yaw applied about it (see the module docstring)
+        t = (r @ r0.T) @ t0
     step = r @ r0.T  # the correction, in the canonical frame
     angle = math.degrees(math.acos(float(np.clip((np.trace(step) - 1.0) / 2.0, -1.0, 1.0))))
     # where the input frame's origin lands, before and after: the shift of the box centre

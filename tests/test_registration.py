@@ -44,7 +44,7 @@ def test_tilted_input_is_registered_in_6dof(car) -> None:
     assert np.linalg.norm(t - t_true) < 0.005
 
 
-def test_upright_input_keeps_roll_and_pitch(car) -> None:
+def test_upright_input_gets_the_yaw_and_keeps_tilt_and_centre(car) -> None:
     full, side = car
     r_true = euler_to_matrix(np.radians([[0.0, 0.0, 4.0]]))[0]  # a tracker's yaw error
     t_true = np.array([0.02, 0.01, 0.0])
@@ -53,7 +53,8 @@ def test_upright_input_keeps_roll_and_pitch(car) -> None:
     assert ok
     assert r[2, 2] == 1.0 and np.all(r[2, :2] == 0) and np.all(r[:2, 2] == 0)  # about z only
     assert abs(math.degrees(math.atan2(r[1, 0], r[0, 0])) - 4.0) < 0.3
-    assert np.linalg.norm(t - t_true) < 0.005
+    # ICP solved the shift to find the yaw, but the centre stays the T-Net's (here: the box's)
+    np.testing.assert_allclose(r.T @ t, np.zeros(3), atol=1e-12)
 
 
 def test_large_corrections_are_refused(car) -> None:
