@@ -6,7 +6,8 @@ Tables (CD ×10⁴ in the normalised canonical frame unless said):
   ``no_refine`` (stage 1 output P_in) and every other method of the run; paper disturbance
   (Tables V, VII), and ``temporal`` on undisturbed input;
 - ``alignment``: CD and EMD of P_align⁰ vs the ground-truth-aligned input, and of the unaligned
-  input (Table VI); plus the rotation error of the T-Net in degrees;
+  input (Table VI); plus the rotation error of the T-Net in degrees, and both after the pose
+  refinement (:mod:`kittishape.registration`);
 - ``inputs``: CD at frames 1..5 for 2048 / 1024 / 512 / 256 distinct input points (Table IX);
 - ``errors_*`` (:mod:`kittishape.eval_errors`): shape CD, refined-box pose (centre, yaw,
   rotation) and end-to-end CD for every method, per car set (procedural test cars, real meshes)
@@ -84,7 +85,8 @@ def _run_network(method: TemporalMethod, ds: SimCarsDataset, items: list[int], n
                  refine: bool, temporal: bool, bs: int):
     """Stream ``n_frames`` of each item through the network; per-frame CD and alignment stats."""
     cds = np.zeros((len(items), n_frames))
-    align = {"cd_aligned": [], "emd_aligned": [], "cd_input": [], "emd_input": [], "rot_err": []}
+    align = {"cd_aligned": [], "emd_aligned": [], "cd_input": [], "emd_input": [], "rot_err": [],
+             "cd_aligned_icp": [], "rot_err_icp": []}
     for k in range(0, len(items), bs):
         chunk = items[k:k + bs]
         batch = [ds[i] for i in chunk]
@@ -107,7 +109,26 @@ def _run_network(method: TemporalMethod, ds: SimCarsDataset, items: list[int], n
                 align["emd_input"] += list(emd_corresponding(partial[:, 0], aligned[:, 0]).numpy())
                 r_err = out.rotation.float() @ rot_gt[:, 0].transpose(1, 2)
                 align["rot_err"] += list(rotation_angle_deg(r_err).numpy())
+                # the same after the pose refinement of complete --pose-refine
+                r_icp, t_icp = _icp_alignment(partial[:, 0], out)
+                a_icp = partial[:, 0].double() @ r_icp.transpose(1, 2) + t_icp[:, None]
+                align["cd_aligned_icp"] += list(_cd(a_icp, aligned[:, 0]))
+                r_err = r_icp.float() @ rot_gt[:, 0].transpose(1, 2)
+                align["rot_err_icp"] += list(rotation_angle_deg(r_err).numpy())
     return cds, {k: float(np.mean(v)) for k, v in align.items()}
+
+
+def _icp_alignment(partial: torch.Tensor, out) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, 3, 3), (B, 3) float64: the network's alignment refined by ICP of the (B, N, 3) input
+    onto its coarse completion (:func:`kittishape.registration.refine_pose`)."""
+    from kittishape.registration import refine_pose
+
+    src, coarse = partial.double().numpy(), out.coarse.double().numpy()
+    rot, tr = out.rotation.double().numpy(), out.translation.double().numpy()
+    res = [refine_pose(np.unique(src[i], axis=0), coarse[i], rot[i], tr[i])[:2]
+           for i in range(len(src))]
+    return (torch.as_tensor(np.stack([r for r, _ in res])),
+            torch.as_tensor(np.stack([t for _, t in res])))
 
 
 def _run_baseline(method: CompletionMethod, ds: SimCarsDataset, items: list[int],
@@ -309,7 +330,8 @@ def format_tables(tables: dict[str, pd.DataFrame]) -> str:
         parts += ["Per-frame CD x1e4 (held-out simulated cars, paper disturbance, mean over "
                   "draws)", tables["frames"].to_string(**fmt), "",
                   "Alignment (frame 1): CD x1e4 / EMD of P_align vs the GT-aligned input, and "
-                  "of the unaligned input; T-Net rotation error (deg)",
+                  "of the unaligned input; T-Net rotation error (deg); *_icp: after the pose "
+                  "refinement (complete --pose-refine)",
                   tables["alignment"].to_string(**fmt), "",
                   "CD x1e4 by distinct input points (Table IX)",
                   tables["inputs"].to_string(**fmt), ""]

@@ -87,7 +87,8 @@ def test_paper_tables_still_there_with_every_baseline(tables):
     names = list(dict.fromkeys(fr.index.get_level_values("method")))
     assert names == ["temporal", "no_temporal", "no_refine", *BASELINES]
     assert list(tables["inputs"].index) == [64, 128]
-    assert {"cd_aligned", "emd_aligned", "rot_err"} <= set(tables["alignment"].columns)
+    assert {"cd_aligned", "emd_aligned", "rot_err", "cd_aligned_icp", "rot_err_icp"} <= set(
+        tables["alignment"].columns)
 
 
 def test_results_written_and_printed(tables, tmp_path: Path):
