@@ -20,6 +20,14 @@
  *     ball != 0 as well (PointNet++'s ball query): unfilled slots repeat slot 0, and a query with
  *     no point inside gets the nearest point overall in every slot.
  *   threads > 1 splits the clouds of the batch over that many threads. The GIL is released.
+ *
+ * icp(src, n_valid, tgt, b, n, m, rot, trans, upright, iterations, tol, threads):
+ *   refine_pose's ICP loop for a batch (kittishape.registration.refine_poses; see the section
+ *   below). src (b, n, 3) and tgt (b, m, 3) float64, of src only the first n_valid[c] rows
+ *   (b,) int64 count; rot (b, 3, 3) and trans (b, 3) float64, the start, overwritten with the
+ *   result; upright (b,) int64, nonzero: rotations about z only. Objects with n_valid < 3 (or
+ *   m < 3) are left as they are; a non-finite moved point leaves NaN in rot (the caller
+ *   refuses it; the caller passes finite targets).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -631,10 +639,355 @@ static PyObject *knn(PyObject *self, PyObject *args)
     return ret;
 }
 
+/* ---- ICP: point-to-point registration of a source onto a target, the kernel behind
+ * kittishape.registration.refine_poses (keep = 1). The loop of refine_pose, exactly: per
+ * iteration the source is moved by (r, t), each point paired with its nearest target point (by
+ * the tie rule), and the rigid step (dr, dt) between the pairs composed onto the pose,
+ * r = dr r, t = dr t + dt; it stops once the step moves the points less than tol (rms over the
+ * coordinates, as NumPy's mean). The step is _kabsch's: about z by atan2 where upright, else
+ * the proper rotation by Horn's quaternion method (the rotation of the SVD with the det
+ * correction, without an SVD: the top eigenvector of a 4x4 symmetric matrix, cyclic Jacobi).
+ *
+ * One grid per target, built once. A search returns each point's ICP_K nearest; while the
+ * point has moved less since then than the gap from its nearest candidate to the farthest
+ * (with a margin far above rounding), no other target point can be nearer, so the nearest is
+ * the nearest of the candidates and the next search waits (most points in most iterations:
+ * ICP moves them little). The pairs are the brute-force ones either way. */
+
+/* The unit eigenvector of the largest eigenvalue of the symmetric 4x4 a (overwritten).
+ * Cyclic Jacobi: each rotation zeroes one off-diagonal pair; a handful of sweeps reach the
+ * rounding floor. Of equal eigenvalues the first wins, so a zero matrix gives (1, 0, 0, 0). */
+static void top_eigvec4(double a[4][4], double out[4])
+{
+    double v[4][4] = {{1, 0, 0, 0}, {0, 1, 0, 0}, {0, 0, 1, 0}, {0, 0, 0, 1}};
+    for (int sweep = 0; sweep < 50; sweep++) {
+        double off = 0;
+        for (int p = 0; p < 3; p++)
+            for (int q = p + 1; q < 4; q++) off += fabs(a[p][q]);
+        if (off == 0) break;
+        for (int p = 0; p < 3; p++)
+            for (int q = p + 1; q < 4; q++) {
+                const double apq = a[p][q];
+                if (apq == 0) continue;
+                const double g = 100 * fabs(apq), h = a[q][q] - a[p][p];
+                /* below the diagonal's rounding (after a few sweeps): zero already */
+                if (sweep > 3 && fabs(a[p][p]) + g == fabs(a[p][p]) &&
+                    fabs(a[q][q]) + g == fabs(a[q][q])) {
+                    a[p][q] = a[q][p] = 0;
+                    continue;
+                }
+                double t; /* tan of the angle that zeroes a[p][q], the smaller root */
+                if (fabs(h) + g == fabs(h)) {
+                    t = apq / h;
+                } else {
+                    const double th = 0.5 * h / apq;
+                    t = 1 / (fabs(th) + sqrt(th * th + 1));
+                    if (th < 0) t = -t;
+                }
+                const double c = 1 / sqrt(t * t + 1), s = t * c;
+                for (int k = 0; k < 4; k++) { /* a J, then J^T (a J); v J */
+                    const double kp = a[k][p], kq = a[k][q];
+                    a[k][p] = c * kp - s * kq;
+                    a[k][q] = s * kp + c * kq;
+                }
+                for (int k = 0; k < 4; k++) {
+                    const double pk = a[p][k], qk = a[q][k];
+                    a[p][k] = c * pk - s * qk;
+                    a[q][k] = s * pk + c * qk;
+                }
+                a[p][q] = a[q][p] = 0;
+                for (int k = 0; k < 4; k++) {
+                    const double kp = v[k][p], kq = v[k][q];
+                    v[k][p] = c * kp - s * kq;
+                    v[k][q] = s * kp + c * kq;
+                }
+            }
+    }
+    int best = 0;
+    for (int i = 1; i < 4; i++)
+        if (a[i][i] > a[best][best]) best = i;
+    double nrm = 0;
+    for (int k = 0; k < 4; k++) nrm += v[k][best] * v[k][best];
+    nrm = sqrt(nrm);
+    for (int k = 0; k < 4; k++) out[k] = v[k][best] / nrm;
+}
+
+/* The rigid step (dr row-major 3x3, dt) minimising sum |dr a_i + dt - b_i|^2 over the K pairs
+ * of (K, 3) a, b; upright: dr about z. _kabsch's arithmetic: centroids, then sums over the
+ * centred pairs. */
+static void rigid_step(const double *a, const double *b, int64_t K, int upright, double *dr,
+                       double *dt)
+{
+    double ca[3] = {0, 0, 0}, cb[3] = {0, 0, 0};
+    for (int64_t i = 0; i < K; i++)
+        for (int x = 0; x < 3; x++) {
+            ca[x] += a[3 * i + x];
+            cb[x] += b[3 * i + x];
+        }
+    for (int x = 0; x < 3; x++) {
+        ca[x] /= (double)K;
+        cb[x] /= (double)K;
+    }
+    if (upright) {
+        double sn = 0, cs = 0;
+        for (int64_t i = 0; i < K; i++) {
+            const double ax = a[3 * i] - ca[0], ay = a[3 * i + 1] - ca[1];
+            const double bx = b[3 * i] - cb[0], by = b[3 * i + 1] - cb[1];
+            sn += ax * by - ay * bx;
+            cs += ax * bx + ay * by;
+        }
+        const double th = atan2(sn, cs), c = cos(th), s = sin(th);
+        const double r[9] = {c, -s, 0, s, c, 0, 0, 0, 1};
+        memcpy(dr, r, sizeof r);
+    } else {
+        double S[3][3] = {{0}}; /* S[x][y] = sum a0_x b0_y, the cross-covariance */
+        for (int64_t i = 0; i < K; i++) {
+            double a0[3], b0[3];
+            for (int x = 0; x < 3; x++) {
+                a0[x] = a[3 * i + x] - ca[x];
+                b0[x] = b[3 * i + x] - cb[x];
+            }
+            for (int x = 0; x < 3; x++)
+                for (int y = 0; y < 3; y++) S[x][y] += a0[x] * b0[y];
+        }
+        /* Horn (1987): the unit quaternion of the best proper rotation a -> b maximises
+         * q^T N q, N built from S */
+        double N[4][4] = {
+            {S[0][0] + S[1][1] + S[2][2], S[1][2] - S[2][1], S[2][0] - S[0][2],
+             S[0][1] - S[1][0]},
+            {S[1][2] - S[2][1], S[0][0] - S[1][1] - S[2][2], S[0][1] + S[1][0],
+             S[2][0] + S[0][2]},
+            {S[2][0] - S[0][2], S[0][1] + S[1][0], -S[0][0] + S[1][1] - S[2][2],
+             S[1][2] + S[2][1]},
+            {S[0][1] - S[1][0], S[2][0] + S[0][2], S[1][2] + S[2][1],
+             -S[0][0] - S[1][1] + S[2][2]},
+        };
+        double q[4];
+        top_eigvec4(N, q);
+        const double w = q[0], x = q[1], y = q[2], z = q[3];
+        const double r[9] = {w * w + x * x - y * y - z * z, 2 * (x * y - w * z),
+                             2 * (x * z + w * y),
+                             2 * (x * y + w * z), w * w - x * x + y * y - z * z,
+                             2 * (y * z - w * x),
+                             2 * (x * z - w * y), 2 * (y * z + w * x),
+                             w * w - x * x - y * y + z * z};
+        memcpy(dr, r, sizeof r);
+    }
+    for (int x = 0; x < 3; x++)
+        dt[x] = cb[x] - (dr[3 * x] * ca[0] + dr[3 * x + 1] * ca[1] + dr[3 * x + 2] * ca[2]);
+}
+
+typedef struct {
+    const double *src, *tgt;
+    const int64_t *n_valid, *upright;
+    double *rot, *trans;
+    int64_t n, m, iterations, c0, c1;
+    double tol;
+    int failed;
+} IcpJob;
+
+/* candidates kept per source point between searches (measured: 4 beats 2, 3, 5, 6 and 8 on
+ * car crops, each search dearer as it grows) */
+#ifndef ICP_K
+#define ICP_K 4
+#endif
+
+static void *run_icp(void *arg)
+{
+    IcpJob *jb = (IcpJob *)arg;
+    const int64_t n = jb->n, m = jb->m;
+    const int64_t K = m < ICP_K ? m : ICP_K;
+    const size_t nb = (size_t)(n > 0 ? n : 1);
+    double *y = (double *)malloc(nb * 3 * sizeof(double));   /* the moved source */
+    double *z = (double *)malloc(nb * 3 * sizeof(double));   /* its nearest target points */
+    double *far = (double *)malloc(nb * 4 * sizeof(double)); /* K-th distance, where from */
+    int64_t *cand = (int64_t *)malloc(nb * (size_t)K * sizeof(int64_t));
+    double *dist = (double *)malloc((size_t)(4 * m + 72) * sizeof(double)); /* >= n_occ */
+    if (!y || !z || !far || !cand || !dist) {
+        free(y); free(z); free(far); free(cand); free(dist);
+        jb->failed = 1;
+        return NULL;
+    }
+    for (int64_t c = jb->c0; c < jb->c1; c++) {
+        const int64_t nv = jb->n_valid[c];
+        if (nv < 3 || nv > n || m < 3) continue; /* the caller refuses these */
+        Grid g;
+        if (grid_build(&g, jb->tgt + c * m * 3, m, 0)) {
+            jb->failed = 1;
+            break;
+        }
+        const double *src = jb->src + c * n * 3;
+        double *r = jb->rot + 9 * c, *t = jb->trans + 3 * c;
+        const int upright = jb->upright[c] != 0;
+        double guess = g.h; /* the first search's cube: the previous point's K-th distance */
+        for (int64_t it = 0; it < jb->iterations; it++) {
+            int lost = 0;
+            for (int64_t i = 0; i < nv; i++) {
+                const double *p = src + 3 * i;
+                double *q = y + 3 * i, v[3];
+                for (int x = 0; x < 3; x++)
+                    v[x] = (r[3 * x] * p[0] + r[3 * x + 1] * p[1] + r[3 * x + 2] * p[2]) + t[x];
+                if (!(fabs(v[0]) + fabs(v[1]) + fabs(v[2]) < INFINITY)) {
+                    lost = 1; /* search needs a finite query (NaN would never settle) */
+                    break;
+                }
+                int64_t *ci = cand + (size_t)K * (size_t)i;
+                double rad = guess;
+                if (it > 0) {
+                    double qs = fabs(v[0]);
+                    if (fabs(v[1]) > qs) qs = fabs(v[1]);
+                    if (fabs(v[2]) > qs) qs = fabs(v[2]);
+                    /* far above the rounding of these distances (as search's margin) */
+                    const double slack = 1e-7 * g.h + 1e-12 * (g.scale + qs);
+                    /* how far the point has come since the search */
+                    const double *f = far + 4 * i;
+                    const double ex = v[0] - f[1], ey = v[1] - f[2], ez = v[2] - f[3];
+                    const double drift = sqrt((ex * ex + ey * ey) + ez * ez) + slack;
+                    memcpy(q, v, sizeof v);
+                    /* the nearest candidate by the tie rule (key, then index) */
+                    double bk = INFINITY;
+                    int64_t bi = -1;
+                    for (int64_t s = 0; s < K; s++) {
+                        const double *o = g.src + 3 * ci[s];
+                        const double dx = o[0] - v[0], dy = o[1] - v[1], dz = o[2] - v[2];
+                        double d = dx * dx + dy * dy;
+                        d = d + dz * dz;
+                        if (d < bk || (d == bk && ci[s] < bi)) {
+                            bk = d;
+                            bi = ci[s];
+                        }
+                    }
+                    /* every other point is at least the K-th distance less the drift away */
+                    const double lb = f[0] - drift - slack;
+                    if (bi >= 0 && lb > 0 && bk < lb * lb * (1 - 1e-9)) {
+                        memcpy(z + 3 * i, g.src + 3 * bi, 3 * sizeof(double));
+                        continue;
+                    }
+                    /* else search, the first cube past where the K-th candidate can be now
+                     * (one round of cells settles the query) */
+                    rad = f[0] + drift + slack;
+                }
+                memcpy(q, v, sizeof v);
+                double tk[ICP_K];
+                int64_t ti[ICP_K];
+                if (search(&g, q, K, INFINITY, &rad, dist, NULL, tk, ti) < K) {
+                    lost = 1; /* fewer than K finite target points */
+                    break;
+                }
+                memcpy(ci, ti, (size_t)K * sizeof(int64_t));
+                far[4 * i] = K == m ? INFINITY : sqrt(tk[K - 1]); /* all candidates: final */
+                memcpy(far + 4 * i + 1, v, sizeof v);
+                guess = rad;
+                memcpy(z + 3 * i, g.src + 3 * ti[0], 3 * sizeof(double));
+            }
+            if (lost) {
+                for (int x = 0; x < 9; x++) r[x] = NAN; /* refused by the caller */
+                break;
+            }
+            double dr[9], dt[3];
+            rigid_step(y, z, nv, upright, dr, dt);
+            double moved = 0;
+            for (int64_t i = 0; i < nv; i++) {
+                const double *q = y + 3 * i;
+                for (int x = 0; x < 3; x++) {
+                    const double d = ((dr[3 * x] * q[0] + dr[3 * x + 1] * q[1] +
+                                       dr[3 * x + 2] * q[2]) + dt[x]) - q[x];
+                    moved += d * d;
+                }
+            }
+            moved = sqrt(moved / (double)(3 * nv));
+            double r1[9], t1[3]; /* r = dr r, t = dr t + dt */
+            for (int x = 0; x < 3; x++) {
+                for (int w = 0; w < 3; w++)
+                    r1[3 * x + w] = dr[3 * x] * r[w] + dr[3 * x + 1] * r[3 + w] +
+                                    dr[3 * x + 2] * r[6 + w];
+                t1[x] = (dr[3 * x] * t[0] + dr[3 * x + 1] * t[1] + dr[3 * x + 2] * t[2]) + dt[x];
+            }
+            memcpy(r, r1, sizeof r1);
+            memcpy(t, t1, sizeof t1);
+            if (moved < jb->tol) break;
+        }
+        grid_free(&g);
+    }
+    free(y); free(z); free(far); free(cand); free(dist);
+    return NULL;
+}
+
+static PyObject *icp(PyObject *self, PyObject *args)
+{
+    Py_buffer sb, vb, tb, rb, xb, ub;
+    Py_ssize_t b, n, m, iterations;
+    double tol;
+    int threads;
+    if (!PyArg_ParseTuple(args, "y*y*y*nnnw*w*y*ndi", &sb, &vb, &tb, &b, &n, &m, &rb, &xb,
+                          &ub, &iterations, &tol, &threads))
+        return NULL;
+    PyObject *ret = NULL;
+    if (b < 0 || n < 0 || m < 1 || iterations < 0) {
+        PyErr_SetString(PyExc_ValueError, "icp: bad sizes (need m >= 1)");
+    } else if (sb.len != (Py_ssize_t)(b * n * 3 * sizeof(double)) ||
+               vb.len != (Py_ssize_t)(b * sizeof(int64_t)) ||
+               tb.len != (Py_ssize_t)(b * m * 3 * sizeof(double)) ||
+               rb.len != (Py_ssize_t)(b * 9 * sizeof(double)) ||
+               xb.len != (Py_ssize_t)(b * 3 * sizeof(double)) ||
+               ub.len != (Py_ssize_t)(b * sizeof(int64_t))) {
+        PyErr_SetString(PyExc_ValueError, "icp: buffer sizes do not match (b, n, 3), (b,), "
+                                          "(b, m, 3), (b, 3, 3), (b, 3), (b,)");
+    } else {
+        if (threads < 1) threads = 1;
+        if (threads > b) threads = (int)(b > 0 ? b : 1);
+        if (threads > 64) threads = 64;
+        IcpJob jobs[64];
+        pthread_t tid[64];
+        int started[64] = {0};
+        int failed = 0;
+        Py_BEGIN_ALLOW_THREADS
+        for (int t = 0; t < threads; t++) {
+            IcpJob *jb = &jobs[t];
+            jb->src = (const double *)sb.buf;
+            jb->n_valid = (const int64_t *)vb.buf;
+            jb->tgt = (const double *)tb.buf;
+            jb->rot = (double *)rb.buf;
+            jb->trans = (double *)xb.buf;
+            jb->upright = (const int64_t *)ub.buf;
+            jb->n = n; jb->m = m; jb->iterations = iterations; jb->tol = tol;
+            jb->c0 = b * t / threads;
+            jb->c1 = b * (t + 1) / threads;
+            jb->failed = 0;
+        }
+        for (int t = 1; t < threads; t++)
+            started[t] = pthread_create(&tid[t], NULL, run_icp, &jobs[t]) == 0;
+        for (int t = 1; t < threads; t++)
+            if (!started[t]) run_icp(&jobs[t]); /* no thread: do its share here */
+        run_icp(&jobs[0]);
+        for (int t = 1; t < threads; t++)
+            if (started[t]) pthread_join(tid[t], NULL);
+        for (int t = 0; t < threads; t++) failed |= jobs[t].failed;
+        Py_END_ALLOW_THREADS
+        if (failed) {
+            PyErr_NoMemory();
+        } else {
+            Py_INCREF(Py_None);
+            ret = Py_None;
+        }
+    }
+    PyBuffer_Release(&sb);
+    PyBuffer_Release(&vb);
+    PyBuffer_Release(&tb);
+    PyBuffer_Release(&rb);
+    PyBuffer_Release(&xb);
+    PyBuffer_Release(&ub);
+    return ret;
+}
+
 static PyMethodDef methods[] = {
     {"knn", knn, METH_VARARGS,
      "knn(q (b, n, 3) f64, r (b, m, 3) f64, b, n, m, k, bound2, ball, threads, "
      "out_idx (b, n, k) i64, out_key (b, n, k) f64): exact k nearest by the tie rule"},
+    {"icp", icp, METH_VARARGS,
+     "icp(src (b, n, 3) f64, n_valid (b,) i64, tgt (b, m, 3) f64, b, n, m, rot (b, 3, 3) f64 "
+     "in/out, trans (b, 3) f64 in/out, upright (b,) i64, iterations, tol, threads): "
+     "point-to-point ICP, refine_pose's loop (keep = 1)"},
     {NULL, NULL, 0, NULL},
 };
 

@@ -15,6 +15,11 @@ worse on the real meshes and on real KITTI while the yaw got better everywhere (
 docs/design.md). A tilted input (the paper's disturbance) is registered in 6 DoF, centre
 included. Corrections beyond ``max_rot_deg`` / ``max_shift`` are refused (the T-Net's pose is
 kept): ICP onto a wrong shape can slide.
+
+:func:`refine_pose` is the reference (one object, NumPy and cKDTree); :func:`refine_poses` runs a
+batch through the C kernel ``_nn_native.icp`` where it is built (the same loop: the grid's exact
+nearest neighbour, and Horn's quaternion rotation in place of the SVD: the same rotation), about
+ten times faster, and falls back to the reference otherwise.
 """
 
 from __future__ import annotations
@@ -24,6 +29,13 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
+
+try:
+    from kittishape import _nn_native
+except ImportError:  # built without a C compiler: refine_poses loops over refine_pose
+    _nn_native = None
+
+_NATIVE = _nn_native is not None and hasattr(_nn_native, "icp")  # tests switch it off
 
 
 @dataclass(frozen=True)
@@ -101,3 +113,55 @@ def refine_pose(source: np.ndarray, target: np.ndarray, rot: np.ndarray, trans: 
             or not np.all(np.isfinite(r))):
         return r0, t0, False
     return r, t, True
+
+
+def refine_poses(sources: list[np.ndarray], targets: np.ndarray, rots: np.ndarray,
+                 trans: np.ndarray, cfg: PoseRefineConfig = PoseRefineConfig(), workers: int = 1
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`refine_pose` for a batch: the iterations in the C kernel where it is built.
+
+    Args:
+        sources: B arrays (N_i, 3), each object's observed points (any N_i; fewer than 3: refused).
+        targets: (B, M, 3) the completions; rots (B, 3, 3), trans (B, 3) the T-Net's alignments.
+        workers: threads over the objects (native path).
+
+    The native path refuses an object with non-finite points (the reference raises).
+
+    Returns:
+        rots (B, 3, 3), trans (B, 3) refined (the input's where refused), accepted (B,) bool.
+    """
+    b = len(sources)
+    r0 = np.asarray(rots, np.float64).reshape(b, 3, 3)
+    t0 = np.asarray(trans, np.float64).reshape(b, 3)
+    tgt = np.ascontiguousarray(targets, np.float64).reshape(b, np.shape(targets)[-2], 3)
+    m = tgt.shape[1]
+    # trimmed ICP: the reference only (as are the empty cases, refused there)
+    if not _NATIVE or cfg.keep != 1.0 or b == 0 or m < 3:
+        out = [refine_pose(s, tgt[i], r0[i], t0[i], cfg) for i, s in enumerate(sources)]
+        if not out:
+            return r0.copy(), t0.copy(), np.zeros(0, bool)
+        return (np.stack([o[0] for o in out]), np.stack([o[1] for o in out]),
+                np.array([o[2] for o in out]))
+    n_valid = np.array([len(s) for s in sources], np.int64)
+    n = max(int(n_valid.max()), 1)
+    src = np.zeros((b, n, 3))  # rows past an object's count are never read
+    for i, s in enumerate(sources):
+        src[i, :len(s)] = s
+    # non-finite points (where cKDTree raises) would stall the grid: those objects are refused
+    finite = np.isfinite(src).all(axis=(1, 2)) & np.isfinite(tgt).all(axis=(1, 2))
+    n_valid = np.where(finite, n_valid, 0)
+    # tilt_deg per object (math.acos), so the gate decides as refine_pose's does
+    up = np.array([tilt_deg(r) < cfg.tilt_gate_deg for r in r0])
+    r, t = r0.copy(), t0.copy()
+    _nn_native.icp(src, n_valid, tgt, b, n, m, r, t, up.astype(np.int64),
+                   max(0, int(cfg.iterations)), float(cfg.tol), max(1, int(workers)))
+    # upright: keep the T-Net's centre, the yaw applied about it (see the module docstring)
+    step = r @ r0.transpose(0, 2, 1)  # the corrections, in the canonical frame
+    t = np.where(up[:, None], (step @ t0[:, :, None])[:, :, 0], t)
+    cos = np.clip((np.trace(step, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.degrees(np.arccos(cos))
+    shift = np.linalg.norm((r.transpose(0, 2, 1) @ t[:, :, None] - r0.transpose(0, 2, 1)
+                            @ t0[:, :, None])[:, :, 0], axis=1)
+    ok = ((n_valid >= 3) & ~(angle > cfg.max_rot_deg) & ~(shift > cfg.max_shift)
+          & np.isfinite(r).all(axis=(1, 2)))
+    return np.where(ok[:, None, None], r, r0), np.where(ok[:, None], t, t0), ok

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from kittishape.registration import PoseRefineConfig, refine_pose, tilt_deg
+from kittishape import registration
+from kittishape.registration import PoseRefineConfig, refine_pose, refine_poses, tilt_deg
 from kittishape.sim.pose_error import euler_to_matrix
 from kittishape.sim.shapes import generate_car, ground_truth_points
 
@@ -66,6 +67,118 @@ def test_large_corrections_are_refused(car) -> None:
     assert not ok and np.array_equal(r, r0) and np.array_equal(t, t0)
     r, t, ok = refine_pose(src[:2], full, r0, t0)  # too few points to register
     assert not ok and np.array_equal(r, r0)
+
+
+needs_native = pytest.mark.skipif(
+    not registration._NATIVE,
+    reason="kittishape._nn_native.icp not built (python setup.py build_ext --inplace)")
+
+
+def _perturbed(car, seed: int, upright: bool, n: int | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A random small misalignment of the car's side: (source, T-Net rot, T-Net trans).
+
+    upright: the truth and the start differ in yaw (the start's tilt under the gate); else the
+    start is the tilted truth a few degrees off (over the gate). n: that many source points
+    (a random subset)."""
+    side = car[1]
+    rng = np.random.default_rng(seed)
+    if upright:
+        r_true = euler_to_matrix(np.radians([[0.0, 0.0, rng.uniform(-6, 6)]]))[0]
+        r0 = euler_to_matrix(np.radians([[*rng.uniform(-1, 1, 2), rng.uniform(-2, 2)]]))[0]
+    else:
+        r0 = np.eye(3)
+        while tilt_deg(r0) < 4.0:
+            r_true = euler_to_matrix(np.radians([rng.uniform(-9, 9, 3)]))[0]
+            r0 = euler_to_matrix(np.radians([rng.uniform(-4, 4, 3)]))[0] @ r_true
+    src = _observe(side, r_true, rng.uniform(-0.03, 0.03, 3))
+    if n is not None:
+        src = src[rng.choice(len(src), n, replace=False)]
+    return src, r0, rng.uniform(-0.02, 0.02, 3)
+
+
+def _reference(sources, target, rots, trans, cfg=PoseRefineConfig()):
+    out = [refine_pose(s, target, r, t, cfg) for s, r, t in zip(sources, rots, trans)]
+    return (np.stack([o[0] for o in out]), np.stack([o[1] for o in out]),
+            np.array([o[2] for o in out]))
+
+
+@needs_native
+@pytest.mark.parametrize("upright", [True, False])
+def test_native_icp_matches_the_reference(car, upright: bool) -> None:
+    full, _ = car
+    cases = [_perturbed(car, seed, upright) for seed in range(6)]
+    cases.append(_perturbed(car, 99, upright, n=6))  # very few points
+    sources = [c[0] for c in cases]
+    rots, trans = np.stack([c[1] for c in cases]), np.stack([c[2] for c in cases])
+    assert all((tilt_deg(r) < PoseRefineConfig().tilt_gate_deg) == upright for r in rots)
+    targets = np.repeat(full[None], len(cases), 0)
+    r_ref, t_ref, ok_ref = _reference(sources, full, rots, trans)
+    r, t, ok = refine_poses(sources, targets, rots, trans)
+    assert ok_ref[:-1].all()  # the six full crops are refined (not refused)
+    np.testing.assert_array_equal(ok, ok_ref)
+    np.testing.assert_allclose(r, r_ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(t, t_ref, rtol=0, atol=1e-9)
+    assert not np.array_equal(r[:-1], rots[:-1])  # it moved
+
+
+@needs_native
+def test_native_icp_batch_of_different_sizes(car) -> None:
+    full, _ = car
+    cfg = PoseRefineConfig(iterations=40, max_rot_deg=45.0, max_shift=1.0)  # refuse none
+    cases = [_perturbed(car, 10 + i, i % 2 == 0, n) for i, n in enumerate([3, 300, 17, 2, 120])]
+    sources = [c[0] for c in cases]
+    rots, trans = np.stack([c[1] for c in cases]), np.stack([c[2] for c in cases])
+    # other targets per object: the car moved and subsampled
+    targets = np.stack([full[i::2][:1000] + 0.01 * i for i in range(len(cases))])
+    out = [refine_pose(s, targets[i], rots[i], trans[i], cfg) for i, s in enumerate(sources)]
+    r, t, ok = refine_poses(sources, targets, rots, trans, cfg, workers=2)
+    for i, (ri, ti, oki) in enumerate(out):
+        assert ok[i] == oki
+        np.testing.assert_allclose(r[i], ri, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(t[i], ti, rtol=0, atol=1e-9)
+    assert list(ok) == [True, True, True, False, True]  # 2 points: nothing to register
+
+
+@needs_native
+def test_native_icp_refuses_non_finite_input(car) -> None:
+    full, _ = car
+    src, r0, t0 = _perturbed(car, 3, True)
+    bad = src.copy()
+    bad[5] = np.nan
+    r, t, ok = refine_poses([bad, src], np.stack([full, full]), np.stack([r0, r0]),
+                            np.stack([t0, t0]))
+    assert list(ok) == [False, True]
+    np.testing.assert_array_equal(r[0], r0)
+    np.testing.assert_array_equal(t[0], t0)
+    r_nan = r0.copy()
+    r_nan[0, 0] = np.nan  # a non-finite start: the kernel stops, the wrapper refuses
+    r, t, ok = refine_poses([src], full[None], r_nan[None], t0[None])
+    assert not ok[0] and np.array_equal(r[0], r_nan, equal_nan=True)
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_refine_poses_equals_refine_pose(car, monkeypatch, native: bool) -> None:
+    """Either path (the kernel, or the loop over refine_pose without it), and trimmed ICP
+    (always the loop)."""
+    if native and not registration._NATIVE:
+        pytest.skip("kittishape._nn_native.icp not built (python setup.py build_ext --inplace)")
+    monkeypatch.setattr(registration, "_NATIVE", native)
+    full, _ = car
+    cases = [_perturbed(car, 20 + i, i < 2) for i in range(4)]
+    sources = [c[0] for c in cases]
+    rots, trans = np.stack([c[1] for c in cases]), np.stack([c[2] for c in cases])
+    targets = np.repeat(full[None], len(cases), 0)
+    for cfg in (PoseRefineConfig(), PoseRefineConfig(keep=0.9)):
+        r_ref, t_ref, ok_ref = _reference(sources, full, rots, trans, cfg)
+        r, t, ok = refine_poses(sources, targets, rots, trans, cfg)
+        np.testing.assert_array_equal(ok, ok_ref)
+        np.testing.assert_allclose(r, r_ref, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(t, t_ref, rtol=0, atol=1e-9)
+    r, t, ok = refine_poses([], np.zeros((0, 5, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3)))
+    assert r.shape == (0, 3, 3) and t.shape == (0, 3) and ok.shape == (0,)
+    r, t, ok = refine_poses(sources[:1], np.zeros((1, 2, 3)), rots[:1], trans[:1])  # 2 points
+    assert not ok[0] and np.array_equal(r[0], rots[0]) and np.array_equal(t[0], trans[0])
 
 
 def test_temporal_icp_variant_refines_the_pose_not_the_shape() -> None:

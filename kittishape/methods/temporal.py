@@ -120,11 +120,11 @@ class TemporalMethod(CompletionMethod):
         rot = out.rotation.double().cpu().numpy()
         tr = out.translation.double().cpu().numpy()
         if self.pose_refine:
-            from kittishape.registration import refine_pose
+            from kittishape.registration import refine_poses
 
             src = x[:b].float().cpu().numpy()
             coarse = out.coarse[:b].float().cpu().numpy()
-            for i in range(b):  # the lifted input repeats points: ICP needs each once
-                rot[i], tr[i], _ = refine_pose(np.unique(src[i], axis=0), coarse[i], rot[i],
-                                               tr[i])
+            # the lifted input repeats points: ICP needs each once
+            rot[:b], tr[:b], _ = refine_poses([np.unique(s, axis=0) for s in src], coarse,
+                                              rot[:b], tr[:b])
         return [Completion(points=pts[i], rotation=rot[i], translation=tr[i]) for i in range(b)]
