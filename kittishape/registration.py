@@ -8,7 +8,8 @@ aligned input itself (its control points), onto which ICP would stay where it st
 
 A car on the road is upright. Where the T-Net finds the input upright (tilt below
 ``tilt_gate_deg``) ICP runs about z only (yaw and translation), and only its yaw is kept, applied
-about the T-Net's centre, with the T-Net's roll and pitch: a full 6-DoF registration onto an
+about the T-Net's centre, and the car is levelled (``level``: roll and pitch 0, as the tracker's
+own boxes are): a full 6-DoF registration onto an
 approximate shape adds ~1.5° of spurious tilt to an upright car, and its shift follows the
 completion's extent (a completion 10 cm short moves the centre 5 cm), which made the centre
 worse on the real meshes and on real KITTI while the yaw got better everywhere (measured,
@@ -48,12 +49,23 @@ class PoseRefineConfig:
     tilt_gate_deg: float = 3.0  # T-Net tilt below this: yaw + translation only
     max_rot_deg: float = 20.0
     max_shift: float = 0.15
+    level: bool = True  # an upright car is levelled: the T-Net's roll and pitch set to 0
 
 
 def tilt_deg(rot: np.ndarray) -> float:
     """Angle (degrees) between the canonical z axis and the input's z axis, for
     ``canonical = rot · input + t``: 0 for an upright alignment (any yaw)."""
     return math.degrees(math.acos(float(np.clip(rot[2, 2], -1.0, 1.0))))
+
+
+def _level(r: np.ndarray) -> np.ndarray:
+    """(B, 3, 3) the rotations about z with the yaw of each of ``r`` (B, 3, 3): roll, pitch 0."""
+    yaw = np.arctan2(r[:, 1, 0], r[:, 0, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    out = np.zeros_like(r)
+    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = c, -s, s, c
+    out[:, 2, 2] = 1.0
+    return out
 
 
 def _kabsch(a: np.ndarray, b: np.ndarray, upright: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -105,6 +117,8 @@ def refine_pose(source: np.ndarray, target: np.ndarray, rot: np.ndarray, trans: 
         if moved < cfg.tol:
             break
     if upright:  # keep the T-Net's centre: yaw applied about it (see the module docstring)
+        if cfg.level:
+            r = _level(r[None])[0]
         t = (r @ r0.T) @ t0
     step = r @ r0.T  # the correction, in the canonical frame
     angle = math.degrees(math.acos(float(np.clip((np.trace(step) - 1.0) / 2.0, -1.0, 1.0))))
@@ -156,6 +170,8 @@ def refine_poses(sources: list[np.ndarray], targets: np.ndarray, rots: np.ndarra
     _nn_native.icp(src, n_valid, tgt, b, n, m, r, t, up.astype(np.int64),
                    max(0, int(cfg.iterations)), float(cfg.tol), max(1, int(workers)))
     # upright: keep the T-Net's centre, the yaw applied about it (see the module docstring)
+    if cfg.level:
+        r = np.where(up[:, None, None], _level(r), r)
     step = r @ r0.transpose(0, 2, 1)  # the corrections, in the canonical frame
     t = np.where(up[:, None], (step @ t0[:, :, None])[:, :, 0], t)
     cos = np.clip((np.trace(step, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)

@@ -58,6 +58,22 @@ def test_upright_input_gets_the_yaw_and_keeps_tilt_and_centre(car) -> None:
     np.testing.assert_allclose(r.T @ t, np.zeros(3), atol=1e-12)
 
 
+@pytest.mark.parametrize("level", [True, False])
+def test_an_upright_car_is_levelled_unless_asked_not_to(car, level: bool) -> None:
+    full, side = car
+    r_true = euler_to_matrix(np.radians([[0.0, 0.0, 3.0]]))[0]
+    src = _observe(side, r_true, np.zeros(3))
+    r0 = euler_to_matrix(np.radians([[1.5, -1.0, 0.0]]))[0]  # a T-Net's small spurious tilt
+    assert tilt_deg(r0) < PoseRefineConfig().tilt_gate_deg
+    r, t, ok = refine_pose(src, full, r0, np.zeros(3), PoseRefineConfig(level=level))
+    assert ok
+    if level:
+        assert tilt_deg(r) == 0.0 and _angle(r @ r_true.T) < 0.3
+    else:  # the T-Net's tilt kept, the yaw corrected about z
+        assert abs(tilt_deg(r) - tilt_deg(r0)) < 1e-9
+    np.testing.assert_allclose(r.T @ t, np.zeros(3), atol=1e-12)  # the T-Net's centre
+
+
 def test_large_corrections_are_refused(car) -> None:
     full, side = car
     r_true = euler_to_matrix(np.radians([[0.0, 0.0, 6.0]]))[0]

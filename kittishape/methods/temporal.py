@@ -95,14 +95,19 @@ class TemporalMethod(CompletionMethod):
         x = torch.as_tensor(np.stack([f.points for f in frames]), device=self.device)
         box = np.array([[f.row.l, f.row.w, f.row.h] for f in frames], np.float64)
         box /= np.array([f.scale for f in frames])[:, None]
-        return self.complete(states, x.to(self.dtype), torch.as_tensor(box, dtype=torch.float32))
+        # each observed point once: the crop itself, or the input where it is a subset of it
+        sources = [f.observed if len(f.observed) <= len(f.points) else f.points for f in frames]
+        return self.complete(states, x.to(self.dtype), torch.as_tensor(box, dtype=torch.float32),
+                             sources)
 
     def complete(self, states: list[TrackState], x: torch.Tensor,
-                 box: torch.Tensor | None = None) -> list[Completion]:
+                 box: torch.Tensor | None = None, sources: list[np.ndarray] | None = None
+                 ) -> list[Completion]:
         """(B, N, 3) inputs of ``len(states)`` tracklets → completions (states updated).
 
         ``box`` (B, 3): the tracker boxes' l, w, h / diagonal (read by networks with
-        ``box_input``; ignored by the others).
+        ``box_input``; ignored by the others). ``sources``: each input's distinct points, for
+        the pose refinement (default: found in ``x``).
         """
         box = box.to(self.device) if box is not None and self.net.cfg.box_input else None
         for s in states:
@@ -122,9 +127,8 @@ class TemporalMethod(CompletionMethod):
         if self.pose_refine:
             from kittishape.registration import refine_poses
 
-            src = x[:b].float().cpu().numpy()
+            if sources is None:  # the lifted input repeats points: ICP needs each once
+                sources = [np.unique(s, axis=0) for s in x[:b].float().cpu().numpy()]
             coarse = out.coarse[:b].float().cpu().numpy()
-            # the lifted input repeats points: ICP needs each once
-            rot[:b], tr[:b], _ = refine_poses([np.unique(s, axis=0) for s in src], coarse,
-                                              rot[:b], tr[:b])
+            rot[:b], tr[:b], _ = refine_poses(sources, coarse, rot[:b], tr[:b])
         return [Completion(points=pts[i], rotation=rot[i], translation=tr[i]) for i in range(b)]
