@@ -487,7 +487,8 @@ def _csv_choice(allowed, variants: tuple[str, ...] = ()):
 @click.option("--method", "methods", default=",".join(METHODS), show_default=True,
               callback=_csv_choice(tuple(METHODS), VARIANTS),
               help="Methods compared (comma-separated); NAME:offline scores the second pass "
-                   "of an offline method, temporal:align2 runs the T-Nets twice.")
+                   "of an offline method, temporal:align2 runs the T-Nets twice, "
+                   "temporal:noicp skips the pose refinement.")
 @click.option("--ablations/--no-ablations", default=True, show_default=True,
               help="The paper's tables (ablations, alignment, input counts).")
 @click.option("--real-root", type=click.Path(path_type=Path), default=None,

@@ -121,14 +121,12 @@ def _run_network(method: TemporalMethod, ds: SimCarsDataset, items: list[int], n
 def _icp_alignment(partial: torch.Tensor, out) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, 3, 3), (B, 3) float64: the network's alignment refined by ICP of the (B, N, 3) input
     onto its coarse completion (:func:`kittishape.registration.refine_pose`)."""
-    from kittishape.registration import refine_pose
+    from kittishape.registration import refine_poses
 
-    src, coarse = partial.double().numpy(), out.coarse.double().numpy()
-    rot, tr = out.rotation.double().numpy(), out.translation.double().numpy()
-    res = [refine_pose(np.unique(src[i], axis=0), coarse[i], rot[i], tr[i])[:2]
-           for i in range(len(src))]
-    return (torch.as_tensor(np.stack([r for r, _ in res])),
-            torch.as_tensor(np.stack([t for _, t in res])))
+    src = [np.unique(s, axis=0) for s in partial.double().numpy()]
+    rot, tr, _ = refine_poses(src, out.coarse.double().numpy(), out.rotation.double().numpy(),
+                              out.translation.double().numpy())
+    return torch.as_tensor(rot), torch.as_tensor(tr)
 
 
 def _run_baseline(method: CompletionMethod, ds: SimCarsDataset, items: list[int],
@@ -240,20 +238,21 @@ def evaluate(cfg: EvalConfig, quiet: bool = False) -> dict[str, pd.DataFrame]:
 
 def eval_method(spec: str, **kw) -> CompletionMethod:
     """A method by ``NAME[:VARIANT...]``: ``offline`` (two passes, as ``complete --offline``),
-    ``align2`` (the network's T-Nets run twice), ``icp`` (each alignment refined by ICP onto
-    the coarse completion), so variants are compared in one table."""
+    ``align2`` (the network's T-Nets run twice), ``noicp`` (the T-Net's alignment without
+    the pose refinement that ``temporal`` and ``complete`` apply), so variants are compared in
+    one table."""
     from kittishape.errors import UserError
 
     name, *variants = spec.split(":")
     method = make_method(name, **kw)
     for v in variants:
-        attr = {"offline": "offline", "align2": "align_iters", "icp": "pose_refine"}[v]
+        attr = {"offline": "offline", "align2": "align_iters", "noicp": "pose_refine"}[v]
         if not hasattr(method, attr):
             raise UserError(f"method '{name}' has no variant '{v}'")
         if v == "offline":
             method.offline = True
-        elif v == "icp":
-            method.pose_refine = True
+        elif v == "noicp":
+            method.pose_refine = False
         else:
             method.align_iters = method.net.encoder.align_iters = 2
     return method
@@ -273,7 +272,7 @@ def _evaluate(cfg: EvalConfig, quiet: bool) -> dict[str, pd.DataFrame]:
     net = methods.get("temporal")
     if net is None and cfg.ablations and cfg.shapes > 0:
         net = TemporalMethod.from_weights(weights)
-    # the input size of the network, whichever variant of it runs (temporal:icp alone too)
+    # the input size of the network, whichever variant of it runs (temporal:noicp alone too)
     nets = [m for m in [net, *methods.values()] if isinstance(m, TemporalMethod)]
     n_points = nets[0].net.cfg.n_points if nets else CropConfig().n_points
     tables: dict[str, pd.DataFrame] = {}

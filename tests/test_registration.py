@@ -204,7 +204,7 @@ def test_temporal_icp_variant_refines_the_pose_not_the_shape() -> None:
     from kittishape.evaluate import eval_method
     from kittishape.model.network import TrackState, typical_box
 
-    plain, icp = eval_method("temporal"), eval_method("temporal:icp")
+    plain, icp = eval_method("temporal:noicp"), eval_method("temporal")
     assert icp.pose_refine and icp.config()["pose_refine"] and not plain.pose_refine
     x = torch.as_tensor(fixed_input(plain.net.cfg.n_points, 2, (512, 300, 120)))
     sa, sb = [TrackState() for _ in range(3)], [TrackState() for _ in range(3)]

@@ -73,9 +73,9 @@ METHODS: dict[str, Callable[[MethodOptions], CompletionMethod]] = {
 
 
 # evaluate's method suffixes (NAME:VARIANT): offline = two passes, scored on the second, as
-# `complete --offline`; align2 = the network's T-Nets applied twice; icp = each alignment
-# refined by ICP onto the network's coarse completion (kittishape.registration)
-VARIANTS = ("offline", "align2", "icp")
+# `complete --offline`; align2 = the network's T-Nets applied twice; noicp = the network's
+# alignment as it is, without the pose refinement (kittishape.registration) complete applies
+VARIANTS = ("offline", "align2", "noicp")
 
 
 def make_method(name: str, n_out: int = 2048, weights: Path | None = None,

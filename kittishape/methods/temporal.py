@@ -50,7 +50,7 @@ class TemporalMethod(CompletionMethod):
                  precision: str = "fp32", device: str = "cpu", refine: bool = True,
                  temporal: bool = True, weights: Path | None = None,
                  align_iters: int = 1, pad_to: int | None = None, offline: bool = False,
-                 pose_refine: bool = False) -> None:
+                 pose_refine: bool = True) -> None:
         self.precision, self.device = precision, torch.device(device)
         self.dtype = torch.bfloat16 if precision == "bf16" else torch.float32
         self.net = net.to(self.device, self.dtype).eval()
