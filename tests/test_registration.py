@@ -197,7 +197,10 @@ def test_refine_poses_equals_refine_pose(car, monkeypatch, native: bool) -> None
     assert not ok[0] and np.array_equal(r[0], rots[0]) and np.array_equal(t[0], trans[0])
 
 
-def test_temporal_icp_variant_refines_the_pose_not_the_shape() -> None:
+def test_pose_refinement_moves_the_pose_and_keeps_the_observation_in_place() -> None:
+    """The decoded points are the network's; the control points (observed points) move with
+    the pose correction, so in the tracker's frame they stay where the observation is (up to
+    the refiner's small offset)."""
     import torch
 
     from kittishape.bench import fixed_input
@@ -211,8 +214,14 @@ def test_temporal_icp_variant_refines_the_pose_not_the_shape() -> None:
     moved = 0.0
     for t in range(2):
         a, b = plain.complete(sa, x[t], typical_box(3)), icp.complete(sb, x[t], typical_box(3))
+        nc = plain.net.cfg.n_control
         for ca, cb in zip(a, b):
-            np.testing.assert_array_equal(ca.points, cb.points)
+            np.testing.assert_array_equal(ca.points[nc:], cb.points[nc:])
+            # they differ only by the refiner's offset Δ (≤ max_offset) seen through the two
+            # rotations: |(R'ᵀ − Rᵀ) Δ| ≤ max_offset · angle
+            bound = plain.net.cfg.max_offset * math.radians(_angle(ca.rotation @ cb.rotation.T))
+            gap = np.abs(ca.to_tracker_frame()[:nc] - cb.to_tracker_frame()[:nc]).max()
+            assert gap <= bound * 1.01 + 1e-6
             np.testing.assert_allclose(cb.rotation @ cb.rotation.T, np.eye(3), atol=1e-6)
             assert np.linalg.det(cb.rotation) > 0
             moved = max(moved, _angle(ca.rotation @ cb.rotation.T))

@@ -130,5 +130,15 @@ class TemporalMethod(CompletionMethod):
             if sources is None:  # the lifted input repeats points: ICP needs each once
                 sources = [np.unique(s, axis=0) for s in x[:b].float().cpu().numpy()]
             coarse = out.coarse[:b].float().cpu().numpy()
-            rot[:b], tr[:b], _ = refine_poses(sources, coarse, rot[:b], tr[:b])
+            r0, t0 = rot[:b].copy(), tr[:b].copy()
+            rot[:b], tr[:b], _ = refine_poses(sources, coarse, r0, t0)
+            # the output's control points are observed points placed by the T-Net's pose: move
+            # them with the correction, so the observation lands on itself under the refined
+            # pose (the decoded points stay: they come from the shape code, not the pose)
+            nc = self.net.cfg.n_control
+            idx = out.enc.fps_order[:b, :nc].cpu().numpy()
+            xc = np.take_along_axis(x[:b].double().cpu().numpy(), idx[:, :, None], axis=1)
+            moved = (xc @ rot[:b].transpose(0, 2, 1) + tr[:b, None]
+                     - xc @ r0.transpose(0, 2, 1) - t0[:, None])
+            pts[:b, :nc] += moved.astype(np.float32)
         return [Completion(points=pts[i], rotation=rot[i], translation=tr[i]) for i in range(b)]
