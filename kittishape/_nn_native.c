@@ -21,6 +21,9 @@
  *     no point inside gets the nearest point overall in every slot.
  *   threads > 1 splits the clouds of the batch over that many threads. The GIL is released.
  *
+ * nn_sq(...) and chamfer(...): the nearest key alone (k = 1, no index), on a tree of boxes
+ *   instead of the grid; see their section below.
+ *
  * icp(src, n_valid, tgt, b, n, m, rot, trans, upright, iterations, tol, threads):
  *   refine_pose's ICP loop for a batch (kittishape.registration.refine_poses; see the section
  *   below). src (b, n, 3) and tgt (b, m, 3) float64, of src only the first n_valid[c] rows
@@ -639,6 +642,610 @@ static PyObject *knn(PyObject *self, PyObject *args)
     return ret;
 }
 
+/* ---- k = 1, keys only: nn_sq and chamfer, behind kittishape.nn_np.nn_sq_np and chamfer_np.
+ * Each query's key to its nearest reference point: the minimum over the reference of
+ * d2 = ((rx - qx)^2 + (ry - qy)^2) + (rz - qz)^2 in double precision, the brute-force value bit
+ * for bit (a minimum does not depend on the order it is taken in; which point gives it, the tie
+ * rule's other half, is not asked for here).
+ *
+ * A tree of boxes instead of the grid: a query far from the cloud (a truth point against a
+ * partial crop) costs the grid a pass over its occupied cells, the tree only the nodes near
+ * it. The distinct points are sorted along a Morton curve (a radix sort of their codes on the
+ * cloud's bounding cube) and cut into leaves of BV_LEAF consecutive points; node i of the
+ * complete binary tree above them (heap order: children 2i, 2i + 1) holds the min and max of
+ * its points' coordinates. The pruning is exact without a margin: a box's gap to a point (or
+ * to another box) is summed as a key is (per axis the larger of lo - q and q - hi, 0 inside;
+ * the same subtractions, squares and order of the sums), so by the monotonicity of rounding it
+ * is at most the key of any point inside. A node is left out only when its gap is not below
+ * the key it would have to beat.
+ *
+ * The queries go GROUP at a time, neighbours on their own Morton curve; a group visits the
+ * nodes nearest its box first and takes the keys of every point of a leaf for all its queries
+ * at once (branch-free loops the compiler vectorises over the queries), so its best keys are
+ * soon tight and the rest of the tree is cut off by the worst of them.
+ *
+ * Copies (a resampled crop repeats its points) are taken once on either side: in Morton order
+ * they are neighbours (the same code), and equal coordinates give equal keys (-0.0 against 0.0
+ * too: the differences differ at most in the sign of a zero, which squaring drops).
+ *
+ * nn_sq(q, r, n, m, out):
+ *   q (n, 3) and r (m, 3) C-contiguous float64 buffers (finite: the caller checks), m >= 1;
+ *   out (n,) float64, each query's smallest key. The GIL is released.
+ * chamfer(a, b, n, m, threads, out_ab, out_ba):
+ *   out_ab (n,) = nn_sq(a, b), out_ba (m,) = nn_sq(b, a), n, m >= 1, from one tree per cloud
+ *   (each cloud's sorted points are the other's queries); threads > 1: the two halves side by
+ *   side on two threads. The GIL is released.
+ */
+
+#ifndef BV_LEAF
+#define BV_LEAF 32 /* points per leaf (measured on car completions: 32 and 64 beat 8 and 16) */
+#endif
+#ifndef GROUP
+#define GROUP 16 /* queries taken together (16 beats 8 and 32) */
+#endif
+#ifndef NN1_BRUTE
+#define NN1_BRUTE 64 /* at most this many queries: every point, no tree (it costs more) */
+#endif
+#define RUN_LOOK 8 /* a copy is looked for among the last RUN_LOOK distinct points of its code */
+
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__) && \
+    !defined(NN1_NO_CLONES)
+#define NN1_CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define NN1_CLONES
+#endif
+#if defined(__GNUC__)
+#define NN1_INLINE static inline __attribute__((always_inline))
+#else
+#define NN1_INLINE static inline
+#endif
+#if defined(_MSC_VER)
+#define NN1_RESTRICT __restrict
+#else
+#define NN1_RESTRICT restrict
+#endif
+#if defined(__GNUC__) && !defined(__clang__)
+/* The loops below select (`a > b ? a : b`) between values they compute; GCC 12 leaves such
+ * loops scalar under trapping math ("control flow in loop") and vectorises them without it.
+ * No value changes: trapping math only concerns FP exceptions, which nothing here enables;
+ * contraction is named again so that it stays off (checked: no FMA with -mfma either). */
+#pragma GCC push_options
+#pragma GCC optimize("no-trapping-math", "fp-contract=off")
+#endif
+
+typedef struct {
+    double *xs, *ys, *zs; /* the distinct points in Morton order, then inf up to whole leaves */
+    int64_t m;            /* how many distinct */
+    int32_t *rep;         /* (n) which of them each input point is (NULL: not asked for) */
+} Sorted;
+
+typedef struct {
+    double lo[3], hi[3];
+} Box;
+
+typedef struct {
+    Sorted p;
+    int64_t leaves; /* P, a power of two; leaf j holds the points [j L, (j + 1) L) */
+    Box *box;       /* (2P) node 1 the root, node i's children 2i, 2i + 1, leaf j node P + j;
+                     * a leaf past the points: lo = inf, hi = -inf (every gap inf) */
+} Bvh;
+
+static inline uint32_t spread10(uint32_t v) /* bit k of v to bit 3k */
+{
+    v &= 0x3ff;
+    v = (v | (v << 16)) & 0x030000FFu;
+    v = (v | (v << 8)) & 0x0300F00Fu;
+    v = (v | (v << 4)) & 0x030C30C3u;
+    v = (v | (v << 2)) & 0x09249249u;
+    return v;
+}
+
+static inline uint32_t quant(double v, double lo, double inv, double top)
+{
+    double t = (v - lo) * inv;
+    t = t > 0 ? t : 0;
+    t = t < top ? t : top;
+    return (uint32_t)(int32_t)t;
+}
+
+/* code[i] = the Morton code of point i (B bits per axis from lo, inv per unit, top = 2^B - 1) */
+NN1_CLONES
+static void morton_codes(const double *p, int64_t n, const double *lo, double inv, double top,
+                         uint32_t *code)
+{
+    for (int64_t i = 0; i < n; i++)
+        code[i] = spread10(quant(p[3 * i], lo[0], inv, top)) << 2 |
+                  spread10(quant(p[3 * i + 1], lo[1], inv, top)) << 1 |
+                  spread10(quant(p[3 * i + 2], lo[2], inv, top));
+}
+
+/* The distinct points of p (n, 3), n >= 1, in Morton order (B bits per axis on p's bounding
+ * cube, B growing with n; a stable radix sort in two passes) and, with want_rep, which of them
+ * each point is; -1 if out of memory. The codes decide the order, nothing else. */
+static int sort_points(Sorted *s, const double *p, int64_t n, int want_rep)
+{
+    double lo[3], hi[3];
+    for (int a = 0; a < 3; a++) lo[a] = hi[a] = p[a];
+    for (int64_t i = 1; i < n; i++)
+        for (int a = 0; a < 3; a++) {
+            const double v = p[3 * i + a];
+            lo[a] = v < lo[a] ? v : lo[a];
+            hi[a] = v > hi[a] ? v : hi[a];
+        }
+    double ext = 0;
+    for (int a = 0; a < 3; a++)
+        if (hi[a] - lo[a] > ext) ext = hi[a] - lo[a];
+    const int B = n <= 4096 ? 6 : n <= (1 << 18) ? 8 : 10, D = 3 * B / 2;
+    const uint32_t dmask = (1u << D) - 1;
+    const double top = (double)((1u << B) - 1);
+    const double inv = ext > 0 && ext < INFINITY ? (double)(1u << B) / ext : 0;
+    const int64_t cap = (n + BV_LEAF - 1) / BV_LEAF * BV_LEAF;
+    uint32_t *code = (uint32_t *)malloc((size_t)n * 2 * sizeof(uint32_t));
+    int32_t *ord = (int32_t *)malloc((size_t)n * sizeof(int32_t));
+    int32_t *cnt = (int32_t *)calloc((size_t)2 << D, sizeof(int32_t));
+    s->xs = (double *)malloc((size_t)cap * 3 * sizeof(double));
+    s->rep = want_rep ? (int32_t *)malloc((size_t)n * sizeof(int32_t)) : NULL;
+    if (!code || !ord || !cnt || !s->xs || (want_rep && !s->rep)) {
+        free(code); free(ord); free(cnt); free(s->xs); free(s->rep);
+        s->xs = NULL;
+        s->rep = NULL;
+        return -1;
+    }
+    int32_t *c_lo = cnt, *c_hi = cnt + ((size_t)1 << D); /* both digits' counts, one pass */
+    morton_codes(p, n, lo, inv, top, code);
+    for (int64_t i = 0; i < n; i++) {
+        c_lo[code[i] & dmask]++;
+        c_hi[code[i] >> D]++;
+    }
+    int32_t acc_lo = 0, acc_hi = 0;
+    for (int64_t b = 0; b < ((int64_t)1 << D); b++) {
+        const int32_t x = c_lo[b], y = c_hi[b];
+        c_lo[b] = acc_lo;
+        c_hi[b] = acc_hi;
+        acc_lo += x;
+        acc_hi += y;
+    }
+    uint32_t *by_lo = code + n; /* by the low digit, then (stably) by the high one */
+    for (int64_t i = 0; i < n; i++) by_lo[c_lo[code[i] & dmask]++] = (uint32_t)i;
+    for (int64_t k = 0; k < n; k++) {
+        const uint32_t i = by_lo[k];
+        ord[c_hi[code[i] >> D]++] = (int32_t)i;
+    }
+    free(cnt);
+    double *xs = s->xs, *ys = xs + cap, *zs = xs + 2 * cap;
+    int64_t m = 0, run = 0; /* run: the first distinct point of the current code */
+    for (int64_t k = 0; k < n; k++) {
+        const int64_t i = ord[k];
+        const double *v = p + 3 * i;
+        if (k == 0 || code[i] != code[ord[k - 1]]) run = m;
+        int64_t j = m - 1;
+        const int64_t stop = m - RUN_LOOK > run ? m - RUN_LOOK : run;
+        for (; j >= stop; j--)
+            if (xs[j] == v[0] && ys[j] == v[1] && zs[j] == v[2]) break;
+        if (j < stop) { /* new (or a copy too far back in a crowded code: kept twice) */
+            xs[m] = v[0];
+            ys[m] = v[1];
+            zs[m] = v[2];
+            j = m++;
+        }
+        if (s->rep) s->rep[i] = (int32_t)j;
+    }
+    free(code);
+    free(ord);
+    for (int64_t j = m; j < (m + BV_LEAF - 1) / BV_LEAF * BV_LEAF; j++)
+        xs[j] = ys[j] = zs[j] = INFINITY; /* keys inf: never a nearest point */
+    s->ys = ys;
+    s->zs = zs;
+    s->m = m;
+    return 0;
+}
+
+static void sorted_free(Sorted *s)
+{
+    free(s->xs);
+    free(s->rep);
+}
+
+/* The leaves' boxes: per axis the min and max of each leaf's points (eight running minima and
+ * maxima side by side, then those); leaves past the points: lo = inf, hi = -inf. */
+static void leaf_boxes(Bvh *t)
+{
+    const double *v[3] = {t->p.xs, t->p.ys, t->p.zs};
+    const int64_t full = t->p.m / BV_LEAF;
+    for (int64_t j = 0; j < t->leaves; j++) {
+        Box *b = &t->box[t->leaves + j];
+        const int64_t s = j * BV_LEAF, e = j < full ? s + BV_LEAF : s + t->p.m % BV_LEAF;
+        for (int a = 0; a < 3; a++) {
+            double lo = INFINITY, hi = -INFINITY;
+            if (j < full && BV_LEAF % 8 == 0) {
+                double l[8], h[8];
+                for (int u = 0; u < 8; u++) l[u] = h[u] = v[a][s + u];
+                for (int64_t k = s + 8; k < e; k += 8)
+                    for (int u = 0; u < 8; u++) {
+                        const double x = v[a][k + u];
+                        l[u] = x < l[u] ? x : l[u];
+                        h[u] = x > h[u] ? x : h[u];
+                    }
+                for (int u = 0; u < 8; u++) {
+                    lo = l[u] < lo ? l[u] : lo;
+                    hi = h[u] > hi ? h[u] : hi;
+                }
+            } else if (j <= full) {
+                for (int64_t i = s; i < e; i++) {
+                    lo = v[a][i] < lo ? v[a][i] : lo;
+                    hi = v[a][i] > hi ? v[a][i] : hi;
+                }
+            }
+            b->lo[a] = lo;
+            b->hi[a] = hi;
+        }
+    }
+}
+
+/* The tree of the distinct points of r (m, 3), m >= 1; -1 if out of memory. */
+static int bvh_build(Bvh *t, const double *r, int64_t m, int want_rep)
+{
+    t->box = NULL;
+    if (sort_points(&t->p, r, m, want_rep)) return -1;
+    const int64_t nl = (t->p.m + BV_LEAF - 1) / BV_LEAF;
+    int64_t P = 1;
+    while (P < nl) P *= 2;
+    t->leaves = P;
+    t->box = (Box *)malloc((size_t)(2 * P) * sizeof(Box));
+    if (!t->box) {
+        sorted_free(&t->p);
+        return -1;
+    }
+    leaf_boxes(t);
+    for (int64_t i = P - 1; i >= 1; i--) {
+        const Box *l = &t->box[2 * i], *r2 = &t->box[2 * i + 1];
+        for (int a = 0; a < 3; a++) {
+            t->box[i].lo[a] = l->lo[a] < r2->lo[a] ? l->lo[a] : r2->lo[a];
+            t->box[i].hi[a] = l->hi[a] > r2->hi[a] ? l->hi[a] : r2->hi[a];
+        }
+    }
+    return 0;
+}
+
+static void bvh_free(Bvh *t)
+{
+    sorted_free(&t->p);
+    free(t->box);
+}
+
+/* the gap between two boxes, summed as a key: at most the key of any point of one to any
+ * point of the other (per axis a.lo - b.hi <= r - q for r >= a.lo, q <= b.hi) */
+NN1_INLINE double box_box_gap(const Box *a, const Box *b)
+{
+    double dx = a->lo[0] - b->hi[0], dy = a->lo[1] - b->hi[1], dz = a->lo[2] - b->hi[2];
+    const double ex = b->lo[0] - a->hi[0], ey = b->lo[1] - a->hi[1], ez = b->lo[2] - a->hi[2];
+    dx = dx > ex ? dx : ex;
+    dy = dy > ey ? dy : ey;
+    dz = dz > ez ? dz : ez;
+    dx = dx > 0 ? dx : 0;
+    dy = dy > 0 ? dy : 0;
+    dz = dz > 0 ? dz : 0;
+    const double v = dx * dx + dy * dy;
+    return v + dz * dz;
+}
+
+/* best[i] = min(best[i], the keys of query i (qx, qy, qz)[i] to the points j0 <= j < j1 of xs,
+ * ys, zs, x of point j at xs[j * step]), for the GROUP queries: every pair, branch-free */
+NN1_INLINE void group_min(const double *xs, const double *ys, const double *zs, int64_t step,
+                          int64_t j0, int64_t j1, const double *NN1_RESTRICT qx,
+                          const double *NN1_RESTRICT qy, const double *NN1_RESTRICT qz,
+                          double *NN1_RESTRICT best)
+{
+    for (int64_t j = j0; j < j1; j++) {
+        const double rx = xs[j * step], ry = ys[j * step], rz = zs[j * step];
+        for (int i = 0; i < GROUP; i++) {
+            const double dx = rx - qx[i], dy = ry - qy[i], dz = rz - qz[i];
+            double v = dx * dx + dy * dy;
+            v = v + dz * dz;
+            best[i] = v < best[i] ? v : best[i];
+        }
+    }
+}
+
+/* whether the box can hold a point with a key below best[i] for some query i of the group (its
+ * gap to the query, at most the key of any point inside, is below best[i]) */
+NN1_INLINE int group_near(const Box *bx, const double *NN1_RESTRICT qx,
+                          const double *NN1_RESTRICT qy, const double *NN1_RESTRICT qz,
+                          const double *NN1_RESTRICT best)
+{
+    const double l0 = bx->lo[0], l1 = bx->lo[1], l2 = bx->lo[2];
+    const double h0 = bx->hi[0], h1 = bx->hi[1], h2 = bx->hi[2];
+    double g[GROUP];
+    for (int i = 0; i < GROUP; i++) {
+        double dx = l0 - qx[i], dy = l1 - qy[i], dz = l2 - qz[i];
+        const double ex = qx[i] - h0, ey = qy[i] - h1, ez = qz[i] - h2;
+        dx = dx > ex ? dx : ex;
+        dy = dy > ey ? dy : ey;
+        dz = dz > ez ? dz : ez;
+        dx = dx > 0 ? dx : 0;
+        dy = dy > 0 ? dy : 0;
+        dz = dz > 0 ? dz : 0;
+        const double v = dx * dx + dy * dy;
+        g[i] = v + dz * dz;
+    }
+    int any = 0;
+    for (int i = 0; i < GROUP; i++) any |= g[i] < best[i];
+    return any;
+}
+
+typedef struct {
+    double gap;
+    int64_t node;
+} Pending;
+
+/* a binary heap of nodes, the smallest gap on top */
+NN1_INLINE void heap_push(Pending *h, int64_t *n, double gap, int64_t node)
+{
+    int64_t i = (*n)++;
+    while (i > 0) {
+        const int64_t up = (i - 1) / 2;
+        if (h[up].gap <= gap) break;
+        h[i] = h[up];
+        i = up;
+    }
+    h[i].gap = gap;
+    h[i].node = node;
+}
+
+NN1_INLINE Pending heap_pop(Pending *h, int64_t *n)
+{
+    const Pending top = h[0], last = h[--*n];
+    int64_t i = 0;
+    for (;;) {
+        int64_t c = 2 * i + 1;
+        if (c >= *n) break;
+        if (c + 1 < *n && h[c + 1].gap < h[c].gap) c++;
+        if (!(h[c].gap < last.gap)) break;
+        h[i] = h[c];
+        i = c;
+    }
+    h[i] = last;
+    return top;
+}
+
+/* out[u] = the smallest key of query u (of the sorted queries qs) over the tree t. A group's
+ * nodes come off a heap by their gap to the group's box; u, the worst best key of the group,
+ * bounds every one of its answers, so once the nearest node left is not nearer than u no
+ * point left can beat any of them. heap: room for 2 * leaves entries (a node is pushed once). */
+NN1_CLONES
+static void bvh_query(const Bvh *t, const Sorted *qs, double *out, Pending *heap)
+{
+    const int64_t P = t->leaves;
+    double qx[GROUP], qy[GROUP], qz[GROUP], best[GROUP];
+    for (int64_t g0 = 0; g0 < qs->m; g0 += GROUP) {
+        const int64_t ng = qs->m - g0 < GROUP ? qs->m - g0 : GROUP;
+        Box gb;
+        for (int i = 0; i < GROUP; i++) { /* a short group repeats its first query */
+            const int64_t u = g0 + (i < ng ? i : 0);
+            qx[i] = qs->xs[u];
+            qy[i] = qs->ys[u];
+            qz[i] = qs->zs[u];
+            best[i] = INFINITY;
+        }
+        for (int a = 0; a < 3; a++) {
+            const double *v = a == 0 ? qx : a == 1 ? qy : qz;
+            double lo = v[0], hi = v[0];
+            for (int i = 1; i < GROUP; i++) {
+                lo = v[i] < lo ? v[i] : lo;
+                hi = v[i] > hi ? v[i] : hi;
+            }
+            gb.lo[a] = lo;
+            gb.hi[a] = hi;
+        }
+        double u = INFINITY;
+        int64_t nh = 0;
+        heap_push(heap, &nh, box_box_gap(&t->box[1], &gb), 1);
+        while (nh > 0) {
+            const Pending e = heap_pop(heap, &nh);
+            if (!(e.gap < u)) break;
+            if (e.node < P) {
+                for (int64_t c = 2 * e.node; c <= 2 * e.node + 1; c++) {
+                    const double g = box_box_gap(&t->box[c], &gb);
+                    if (g < u) heap_push(heap, &nh, g, c);
+                }
+            } else if (group_near(&t->box[e.node], qx, qy, qz, best)) {
+                const int64_t j0 = (e.node - P) * BV_LEAF;
+                group_min(t->p.xs, t->p.ys, t->p.zs, 1, j0, j0 + BV_LEAF, qx, qy, qz, best);
+                u = best[0];
+                for (int i = 1; i < GROUP; i++) u = best[i] > u ? best[i] : u;
+            }
+        }
+        memcpy(out + g0, best, (size_t)ng * sizeof(double));
+    }
+}
+
+/* A few queries: the keys of every point, GROUP queries at a time. */
+NN1_CLONES
+static void nn1_brute(const double *q, int64_t n, const double *r, int64_t m, double *out)
+{
+    double qx[GROUP], qy[GROUP], qz[GROUP], best[GROUP];
+    for (int64_t g0 = 0; g0 < n; g0 += GROUP) {
+        const int64_t ng = n - g0 < GROUP ? n - g0 : GROUP;
+        for (int i = 0; i < GROUP; i++) {
+            const double *v = q + 3 * (g0 + (i < ng ? i : 0));
+            qx[i] = v[0];
+            qy[i] = v[1];
+            qz[i] = v[2];
+            best[i] = INFINITY;
+        }
+        group_min(r, r + 1, r + 2, 3, 0, m, qx, qy, qz, best);
+        memcpy(out + g0, best, (size_t)ng * sizeof(double));
+    }
+}
+
+/* out[i] = the smallest key of q[i] (n, 3) over r (m, 3), m >= 1; -1 if out of memory. */
+static int nn1_run(const double *q, int64_t n, const double *r, int64_t m, double *out)
+{
+    if (n <= NN1_BRUTE) {
+        nn1_brute(q, n, r, m, out);
+        return 0;
+    }
+    Bvh t;
+    Sorted qs;
+    if (bvh_build(&t, r, m, 0)) return -1;
+    if (sort_points(&qs, q, n, 1)) {
+        bvh_free(&t);
+        return -1;
+    }
+    double *res = (double *)malloc((size_t)qs.m * sizeof(double));
+    Pending *heap = (Pending *)malloc((size_t)(2 * t.leaves) * sizeof(Pending));
+    const int ok = res && heap;
+    if (ok) {
+        bvh_query(&t, &qs, res, heap);
+        for (int64_t i = 0; i < n; i++) out[i] = res[qs.rep[i]];
+    }
+    free(res);
+    free(heap);
+    sorted_free(&qs);
+    bvh_free(&t);
+    return ok ? 0 : -1;
+}
+
+/* chamfer: a tree on each cloud, each one's sorted points the other's queries */
+typedef struct {
+    const double *p;
+    int64_t n;
+    Bvh t;
+    int built, failed;
+} Side;
+
+static void *side_build(void *arg)
+{
+    Side *s = (Side *)arg;
+    s->built = bvh_build(&s->t, s->p, s->n, 1) == 0;
+    return NULL;
+}
+
+typedef struct {
+    Side *mine;
+    const Side *other;
+    double *out;
+} Half;
+
+static void *half_query(void *arg)
+{
+    Half *h = (Half *)arg;
+    Side *s = h->mine;
+    double *res = (double *)malloc((size_t)s->t.p.m * sizeof(double));
+    Pending *heap = (Pending *)malloc((size_t)(2 * h->other->t.leaves) * sizeof(Pending));
+    if (res && heap) {
+        bvh_query(&h->other->t, &s->t.p, res, heap);
+        for (int64_t i = 0; i < s->n; i++) h->out[i] = res[s->t.p.rep[i]];
+    } else {
+        s->failed = 1;
+    }
+    free(res);
+    free(heap);
+    return NULL;
+}
+
+/* out_ab = nn_sq(a, b), out_ba = nn_sq(b, a); threads > 1: b's half on a second thread */
+static int chamfer_run(const double *a, int64_t n, const double *b, int64_t m, int threads,
+                       double *out_ab, double *out_ba)
+{
+    Side sa, sb;
+    memset(&sa, 0, sizeof sa);
+    memset(&sb, 0, sizeof sb);
+    sa.p = a;
+    sa.n = n;
+    sb.p = b;
+    sb.n = m;
+    pthread_t tid;
+    int started = threads > 1 && pthread_create(&tid, NULL, side_build, &sb) == 0;
+    side_build(&sa);
+    if (started) pthread_join(tid, NULL);
+    else side_build(&sb);
+    int failed = !sa.built || !sb.built;
+    if (!failed) {
+        Half ha = {&sa, &sb, out_ab}, hb = {&sb, &sa, out_ba};
+        started = threads > 1 && pthread_create(&tid, NULL, half_query, &hb) == 0;
+        half_query(&ha);
+        if (started) pthread_join(tid, NULL);
+        else half_query(&hb);
+        failed = sa.failed || sb.failed;
+    }
+    if (sa.built) bvh_free(&sa.t);
+    if (sb.built) bvh_free(&sb.t);
+    return failed ? -1 : 0;
+}
+
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC pop_options
+#endif
+
+/* nn_sq and chamfer: see the section's comment */
+static PyObject *nn_sq(PyObject *self, PyObject *args)
+{
+    Py_buffer qb, rb, ob;
+    Py_ssize_t n, m;
+    if (!PyArg_ParseTuple(args, "y*y*nnw*", &qb, &rb, &n, &m, &ob)) return NULL;
+    PyObject *ret = NULL;
+    if (n < 0 || m < 1 || n > INT32_MAX / 2 || m > INT32_MAX / 2) {
+        PyErr_SetString(PyExc_ValueError, "nn_sq: bad sizes (need m >= 1)");
+    } else if (qb.len != (Py_ssize_t)(n * 3 * sizeof(double)) ||
+               rb.len != (Py_ssize_t)(m * 3 * sizeof(double)) ||
+               ob.len != (Py_ssize_t)(n * sizeof(double))) {
+        PyErr_SetString(PyExc_ValueError, "nn_sq: buffer sizes do not match (n, 3), (m, 3), (n,)");
+    } else {
+        int failed;
+        Py_BEGIN_ALLOW_THREADS
+        failed = nn1_run((const double *)qb.buf, n, (const double *)rb.buf, m,
+                         (double *)ob.buf);
+        Py_END_ALLOW_THREADS
+        if (failed) {
+            PyErr_NoMemory();
+        } else {
+            Py_INCREF(Py_None);
+            ret = Py_None;
+        }
+    }
+    PyBuffer_Release(&qb);
+    PyBuffer_Release(&rb);
+    PyBuffer_Release(&ob);
+    return ret;
+}
+
+static PyObject *chamfer(PyObject *self, PyObject *args)
+{
+    Py_buffer ab, bb, xb, yb;
+    Py_ssize_t n, m;
+    int threads;
+    if (!PyArg_ParseTuple(args, "y*y*nniw*w*", &ab, &bb, &n, &m, &threads, &xb, &yb))
+        return NULL;
+    PyObject *ret = NULL;
+    if (n < 1 || m < 1 || n > INT32_MAX / 2 || m > INT32_MAX / 2) {
+        PyErr_SetString(PyExc_ValueError, "chamfer: bad sizes (need n, m >= 1)");
+    } else if (ab.len != (Py_ssize_t)(n * 3 * sizeof(double)) ||
+               bb.len != (Py_ssize_t)(m * 3 * sizeof(double)) ||
+               xb.len != (Py_ssize_t)(n * sizeof(double)) ||
+               yb.len != (Py_ssize_t)(m * sizeof(double))) {
+        PyErr_SetString(PyExc_ValueError, "chamfer: buffer sizes do not match (n, 3), (m, 3), "
+                                          "(n,), (m,)");
+    } else {
+        int failed;
+        Py_BEGIN_ALLOW_THREADS
+        failed = chamfer_run((const double *)ab.buf, n, (const double *)bb.buf, m, threads,
+                             (double *)xb.buf, (double *)yb.buf);
+        Py_END_ALLOW_THREADS
+        if (failed) {
+            PyErr_NoMemory();
+        } else {
+            Py_INCREF(Py_None);
+            ret = Py_None;
+        }
+    }
+    PyBuffer_Release(&ab);
+    PyBuffer_Release(&bb);
+    PyBuffer_Release(&xb);
+    PyBuffer_Release(&yb);
+    return ret;
+}
+
 /* ---- ICP: point-to-point registration of a source onto a target, the kernel behind
  * kittishape.registration.refine_poses (keep = 1). The loop of refine_pose, exactly: per
  * iteration the source is moved by (r, t), each point paired with its nearest target point (by
@@ -984,6 +1591,12 @@ static PyMethodDef methods[] = {
     {"knn", knn, METH_VARARGS,
      "knn(q (b, n, 3) f64, r (b, m, 3) f64, b, n, m, k, bound2, ball, threads, "
      "out_idx (b, n, k) i64, out_key (b, n, k) f64): exact k nearest by the tie rule"},
+    {"nn_sq", nn_sq, METH_VARARGS,
+     "nn_sq(q (n, 3) f64, r (m, 3) f64, n, m, out (n,) f64): each query's smallest key (the "
+     "squared distance to its nearest point of r), exact"},
+    {"chamfer", chamfer, METH_VARARGS,
+     "chamfer(a (n, 3) f64, b (m, 3) f64, n, m, threads, out_ab (n,) f64, out_ba (m,) f64): "
+     "nn_sq both ways (threads > 1: side by side)"},
     {"icp", icp, METH_VARARGS,
      "icp(src (b, n, 3) f64, n_valid (b,) i64, tgt (b, m, 3) f64, b, n, m, rot (b, 3, 3) f64 "
      "in/out, trans (b, 3) f64 in/out, upright (b,) i64, iterations, tol, threads): "

@@ -9,8 +9,12 @@ Two implementations, one result:
 - ``_nn_native.c`` (built by ``setup.py``): a uniform grid per reference cloud; each query visits
   the cells overlapping a cube around it, growing the cube until no unvisited point can precede or
   tie the k-th key. Exact by construction (keys in float64 by the rule, the grid only prunes,
-  with a margin far above the rounding of the cell assignment). About 0.4 ms for a 2048 × 2048
-  nearest-neighbour pass, 1.5 ms for the 2048 × 2048, k = 9 graph (one core).
+  with a margin far above the rounding of the cell assignment). About 1.5 ms for the
+  2048 × 2048, k = 9 graph (one core). The nearest-neighbour keys alone (:func:`nn_sq_np`,
+  :func:`chamfer_np`) take the kernel's k = 1 path instead: a tree of boxes over the distinct
+  points in Morton order, queries 16 at a time, pruned by gaps summed as keys are (no margin
+  needed); the same float64 keys, about 0.15 ms for a 2048 × 2048 pass of car completions
+  (0.6 ms on the grid), 0.3 ms for both ways of a Chamfer distance.
 - scipy's ``cKDTree`` (the fallback without a compiler; part A's path): ``k + 4`` candidates per
   query, keys recomputed and sorted, rows that could cut through a tie redone by brute force.
 
@@ -76,32 +80,50 @@ def knn_np(q: np.ndarray, r: np.ndarray, k: int, bound: float | None = None, bal
     return idx, key
 
 
+def _finite(*clouds: np.ndarray) -> None:
+    if not all(np.isfinite(x).all() for x in clouds):
+        raise ValueError("neighbour search: points must be finite (got NaN or inf)")
+
+
 def nn_sq_np(query: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """(N,) squared distance (the key) from every point of ``query`` (N, 3) to its nearest point
     in ``ref`` (M, 3), float64; NaN for every query point if ``ref`` is empty."""
-    q = np.asarray(query, np.float64).reshape(1, -1, 3)
-    r = np.asarray(ref, np.float64).reshape(1, -1, 3)
-    if q.shape[1] == 0 or r.shape[1] == 0:
-        return np.full(q.shape[1], np.nan)
-    if not (np.isfinite(q).all() and np.isfinite(r).all()):
-        raise ValueError("neighbour search: points must be finite (got NaN or inf)")
-    return knn_np(q, r, 1)[1][0, :, 0]
+    q = np.ascontiguousarray(query, np.float64).reshape(-1, 3)
+    r = np.ascontiguousarray(ref, np.float64).reshape(-1, 3)
+    if len(q) == 0 or len(r) == 0:
+        return np.full(len(q), np.nan)
+    _finite(q, r)
+    if _NATIVE:  # the kernel's k = 1 path: the same keys, without the top-k bookkeeping
+        out = np.empty(len(q), np.float64)
+        _nn_native.nn_sq(q, r, len(q), len(r), out)
+        return out
+    return knn_np(q[None], r[None], 1)[1][0, :, 0]
 
 
-def chamfer_np(a: np.ndarray, b: np.ndarray) -> float:
+def chamfer_np(a: np.ndarray, b: np.ndarray, workers: int = 1) -> float:
     """Chamfer distance of two (N, 3) / (M, 3) numpy clouds, in float64 (the results tables):
     the mean squared nearest-neighbour distance each way, summed; the same value as
     :func:`kittishape.ops.chamfer.chamfer_distance` on float64 tensors.
 
+    Args:
+        workers: 2 or more: the two directions side by side on two threads (native kernel;
+            the GIL is released either way, so calls on several threads overlap).
+
     Raises:
         ValueError: a cloud that is not (N, 3) with N ≥ 1, or non-finite points.
     """
-    a = np.asarray(a, np.float64)
-    b = np.asarray(b, np.float64)
+    a = np.ascontiguousarray(a, np.float64)
+    b = np.ascontiguousarray(b, np.float64)
     for name, x in (("a", a), ("b", b)):
         if x.ndim != 2 or x.shape[1] != 3 or len(x) == 0:
             raise ValueError(f"chamfer_np: {name} must be (N, 3) with N ≥ 1, got {x.shape}")
-    return float(nn_sq_np(a, b).mean()) + float(nn_sq_np(b, a).mean())
+    if not _NATIVE:
+        return float(nn_sq_np(a, b).mean()) + float(nn_sq_np(b, a).mean())
+    _finite(a, b)
+    ab = np.empty(len(a), np.float64)
+    ba = np.empty(len(b), np.float64)
+    _nn_native.chamfer(a, b, len(a), len(b), max(1, int(workers)), ab, ba)
+    return float(ab.mean()) + float(ba.mean())
 
 
 def _keys_np(q: np.ndarray, r: np.ndarray) -> np.ndarray:

@@ -298,6 +298,138 @@ def test_neighbour_kernel_threads_change_nothing():
                           nn_np.knn_np(x, x[:, ::-1], 8, bound=0.05, ball=True)[0])
 
 
+# ---------------------------------------------------------------- the k = 1 kernel (nn_sq, chamfer)
+
+NN1 = pytest.mark.skipif(nn_np._nn_native is None or not hasattr(nn_np._nn_native, "nn_sq"),
+                         reason="the neighbour kernel is not built")
+
+
+def brute_nn_sq(q: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Every pair's key by the tie rule's arithmetic, the smallest per query (NumPy; 256
+    queries at a time)."""
+    return np.concatenate([np.min(nn_np._keys_np(q[i:i + 256, None, :], r[None, :, :]), axis=1)
+                           for i in range(0, len(q), 256)] or [np.zeros(0)])
+
+
+def nn1_clouds() -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """(query, reference) float64 pairs: both sides of the brute-force threshold (64 queries),
+    sizes off the leaf size, copies, one point, far apart, identical, awkward grids."""
+    rng = np.random.default_rng(7)
+    c = car(2, 2048, 40).double().numpy()
+    dup = lifted(car(1, 2048, 41), 37, 5).double().numpy()[0]  # 37 distinct, repeated
+    crowd = np.concatenate([rng.normal(0, 1e-9, (300, 3)), rng.random((20, 3)) * 50])
+    column = np.concatenate([np.full((200, 3), 0.3), [[5.0, 5.0, 5.0]]])  # one Morton code
+    column[:200, 2] += np.arange(200) * 1e-7  # ... but distinct points
+    grid = np.stack(np.meshgrid(*[np.arange(7.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    signed = grid - 3  # zeros of both signs below
+    signed[::2] *= -1.0
+    out = {
+        "car 2048 x 2048": (c[0], c[1]),
+        "car 2048 x copies": (c[0], dup),
+        "copies x car": (dup, c[1]),
+        "identical": (c[0], c[0].copy()),
+        "one reference point": (c[0][:500], c[1][:1]),
+        "one query": (c[0][:1], c[1]),
+        "64 and 65 queries": (c[0][:64], c[1][:333]),
+        "65 queries": (c[0][:65], c[1][:333]),
+        "far apart": (c[0][:700] + np.array([40.0, -3.0, 7.0]), c[1][:900]),
+        "far, one side": (c[0] * 3.0, c[1][c[1][:, 0] > 0.2]),
+        "all equal": (c[0][:300], np.full((100, 3), 0.25)),
+        "crowded codes": (crowd[::-1].copy(), crowd),
+        "crowded copies": (crowd[:40], crowd[rng.integers(0, 60, 900)]),
+        "same x, y": (column[rng.permutation(200)] + [0, 0, 5e-8], column),
+        "grid (exact ties)": (np.round(rng.random((400, 3)) * 6), grid),
+        "signed zeros": (signed, -signed),
+        "1e4 scale": (rng.random((500, 3)) * 1e4, rng.random((777, 3)) * 1e4 + 0.5),
+        "float32 points": (c[0].astype(np.float32).astype(np.float64),
+                           dup.astype(np.float32).astype(np.float64)),
+    }
+    for n in (1, 2, 31, 33, 1000):  # reference sizes around and off the leaf size (32)
+        out[f"{n} reference points"] = (c[1][:200], c[0][:n])
+    return out
+
+
+NN1_CLOUDS = nn1_clouds()
+
+
+@NN1
+@pytest.mark.parametrize("name", NN1_CLOUDS)
+def test_nn_sq_kernel_equals_brute_force(name):
+    """The k = 1 path's keys are the brute-force float64 keys, bit for bit, each way."""
+    q, r = NN1_CLOUDS[name]
+    for a, b in ((q, r), (r, q)):
+        want = brute_nn_sq(a, b)
+        got = nn_np.nn_sq_np(a, b)
+        assert got.dtype == np.float64 and got.shape == (len(a),)
+        assert np.array_equal(got, want)
+        assert np.array_equal(got, nn_np.knn_np(a[None], b[None], 1)[1][0, :, 0])  # the grid
+
+
+@NN1
+@pytest.mark.parametrize("name", NN1_CLOUDS)
+def test_chamfer_kernel_equals_brute_force(name):
+    """Both directions in one call (one or two threads): the brute-force keys' means."""
+    a, b = NN1_CLOUDS[name]
+    want_ab, want_ba = brute_nn_sq(a, b), brute_nn_sq(b, a)
+    ab, ba = np.empty(len(a)), np.empty(len(b))
+    for workers in (1, 2):
+        nn_np._nn_native.chamfer(np.ascontiguousarray(a), np.ascontiguousarray(b), len(a),
+                                 len(b), workers, ab, ba)
+        assert np.array_equal(ab, want_ab) and np.array_equal(ba, want_ba)
+        assert chamfer_np(a, b, workers=workers) == float(want_ab.mean()) + float(want_ba.mean())
+
+
+@NN1
+@pytest.mark.parametrize("seed", range(3))
+def test_nn_sq_kernel_stress(seed):
+    """Random clouds (uniform, box faces, a lattice with ties, clusters) against queries near,
+    off and far from them: the brute-force keys every time."""
+    rng = np.random.default_rng(100 + seed)
+    for trial in range(8):
+        n, m = int(rng.integers(65, 700)), int(rng.integers(1, 700))
+        kind = trial % 4
+        if kind == 0:
+            r = rng.random((m, 3))
+        elif kind == 1:
+            half = np.array([0.44, 0.18, 0.16])
+            r = rng.uniform(-1, 1, (m, 3)) * half
+            face = rng.integers(0, 3, m)
+            r[np.arange(m), face] = np.sign(r[np.arange(m), face]) * half[face]
+        elif kind == 2:
+            r = np.round(rng.random((m, 3)) * 5) / 5
+        else:
+            r = rng.normal(0, 0.01, (m, 3)) + rng.integers(0, 4, (m, 1)) * 0.3
+        base = r[rng.integers(0, m, n)]
+        for q in [base + rng.normal(0, s, base.shape) for s in (0, 1e-6, 1e-3, 0.05, 0.3)] + [
+                base * 2 + 5, rng.random((n, 3)) * 3 - 1]:
+            assert np.array_equal(nn_np.nn_sq_np(q, r), brute_nn_sq(q, r))
+
+
+def test_chamfer_np_native_and_fallback_agree(monkeypatch):
+    a, b = NN1_CLOUDS["car 2048 x copies"]
+    got = chamfer_np(a, b)
+    monkeypatch.setattr(nn_np, "_NATIVE", False)  # the cKDTree path
+    assert chamfer_np(a, b) == got
+    assert np.array_equal(nn_np.nn_sq_np(b, a), brute_nn_sq(b, a))
+
+
+@NN1
+def test_nn_sq_kernel_arguments():
+    x = np.zeros((4, 3))
+    with pytest.raises(ValueError, match="buffer sizes"):
+        nn_np._nn_native.nn_sq(x, x, 5, 4, np.empty(5))
+    with pytest.raises(ValueError, match="need m >= 1"):
+        nn_np._nn_native.nn_sq(x, x[:0], 4, 0, np.empty(4))
+    with pytest.raises(ValueError, match="need n, m >= 1"):
+        nn_np._nn_native.chamfer(x[:0], x, 0, 4, 1, np.empty(0), np.empty(4))
+    assert nn_np.nn_sq_np(np.zeros((0, 3)), x).shape == (0,)
+    assert np.isnan(nn_np.nn_sq_np(x, np.zeros((0, 3)))).all()
+    with pytest.raises(ValueError, match="finite"):
+        nn_np.nn_sq_np(np.full((100, 3), np.nan), x)
+    with pytest.raises(ValueError, match="finite"):
+        chamfer_np(x, np.full((100, 3), np.inf))
+
+
 # ---------------------------------------------------------------- FPS
 
 
