@@ -4,10 +4,12 @@ ones recomputed from the PLYs; the per-scan crop index finds the same points."""
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 from click.testing import CliRunner
 
@@ -79,7 +81,12 @@ def test_tables_from_the_records_equal_the_ones_from_the_plys(stream_root, weigh
     for table, name in ((consistency_table, "consistency.csv"), (fidelity_table, "fidelity.csv")):
         from_plys = table(seq)
         from_plys = from_plys[0] if isinstance(from_plys, tuple) else from_plys
-        assert from_plys.to_csv(index=False, float_format="%.6g") == (seq / name).read_text()
+        # the same rows and values; figures near 0 (an output that holds the observed points)
+        # are rounding noise, which the alignment's round trip through frames.csv moves
+        written = pd.read_csv(seq / name, dtype={"tracklet": str})
+        again = pd.read_csv(io.StringIO(from_plys.to_csv(index=False, float_format="%.6g")),
+                            dtype={"tracklet": str})
+        pd.testing.assert_frame_equal(again, written, check_exact=False, rtol=1e-5, atol=1e-9)
         assert len(from_plys) > 10
     # a record without the streamed figures (an older run's) falls back to its PLYs
     key = sorted(records)[0]
