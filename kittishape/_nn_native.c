@@ -651,16 +651,16 @@ static PyObject *knn(PyObject *self, PyObject *args)
  * A tree of boxes instead of the grid: a query far from the cloud (a truth point against a
  * partial crop) costs the grid a pass over its occupied cells, the tree only the nodes near
  * it. The distinct points are sorted along a Morton curve (a radix sort of their codes on the
- * cloud's bounding cube) and cut into leaves of BV_LEAF consecutive points; node i of the
- * complete binary tree above them (heap order: children 2i, 2i + 1) holds the min and max of
- * its points' coordinates. The pruning is exact without a margin: a box's gap to a point (or
- * to another box) is summed as a key is (per axis the larger of lo - q and q - hi, 0 inside;
- * the same subtractions, squares and order of the sums), so by the monotonicity of rounding it
- * is at most the key of any point inside. A node is left out only when its gap is not below
- * the key it would have to beat.
+ * cloud's bounding cube) and cut into leaves of BV_LEAF consecutive points, each in blocks of
+ * BV_SUB; node i of the complete binary tree above the leaves (heap order: children 2i, 2i + 1)
+ * and every block hold the min and max of their points' coordinates. The pruning is exact
+ * without a margin: a box's gap to a point (or to another box) is summed as a key is (per axis
+ * the larger of lo - q and q - hi, 0 inside; the same subtractions, squares and order of the
+ * sums), so by the monotonicity of rounding it is at most the key of any point inside. A node
+ * or block is left out only when its gap is not below the key it would have to beat.
  *
  * The queries go GROUP at a time, neighbours on their own Morton curve; a group visits the
- * nodes nearest its box first and takes the keys of every point of a leaf for all its queries
+ * nodes nearest its box first and takes the keys of every point of a block for all its queries
  * at once (branch-free loops the compiler vectorises over the queries), so its best keys are
  * soon tight and the rest of the tree is cut off by the worst of them.
  *
@@ -678,13 +678,16 @@ static PyObject *knn(PyObject *self, PyObject *args)
  */
 
 #ifndef BV_LEAF
-#define BV_LEAF 32 /* points per leaf (measured on car completions: 32 and 64 beat 8 and 16) */
+#define BV_LEAF 64 /* points per leaf (measured on the pipeline's clouds: 64 beats 16 and 32) */
 #endif
 #ifndef GROUP
-#define GROUP 16 /* queries taken together (16 beats 8 and 32) */
+#define GROUP 16 /* queries taken together (16 beats 8; 24 and 32 are no faster) */
 #endif
 #ifndef NN1_BRUTE
 #define NN1_BRUTE 64 /* at most this many queries: every point, no tree (it costs more) */
+#endif
+#ifndef BV_SUB
+#define BV_SUB 16 /* points per block of a leaf, each with its own box (16 beats 8 and 64) */
 #endif
 #define RUN_LOOK 8 /* a copy is looked for among the last RUN_LOOK distinct points of its code */
 
@@ -728,6 +731,7 @@ typedef struct {
     int64_t leaves; /* P, a power of two; leaf j holds the points [j L, (j + 1) L) */
     Box *box;       /* (2P) node 1 the root, node i's children 2i, 2i + 1, leaf j node P + j;
                      * a leaf past the points: lo = inf, hi = -inf (every gap inf) */
+    Box *sub;       /* (P * BV_LEAF / BV_SUB) the leaves' blocks of BV_SUB points (in box) */
 } Bvh;
 
 static inline uint32_t spread10(uint32_t v) /* bit k of v to bit 3k */
@@ -846,35 +850,33 @@ static void sorted_free(Sorted *s)
     free(s->rep);
 }
 
-/* The leaves' boxes: per axis the min and max of each leaf's points (eight running minima and
- * maxima side by side, then those); leaves past the points: lo = inf, hi = -inf. */
+/* The boxes of the blocks of BV_SUB points (t->sub), then of the leaves (their union): per
+ * axis the min and max of the points; past the points lo = inf, hi = -inf. */
 static void leaf_boxes(Bvh *t)
 {
     const double *v[3] = {t->p.xs, t->p.ys, t->p.zs};
-    const int64_t full = t->p.m / BV_LEAF;
-    for (int64_t j = 0; j < t->leaves; j++) {
-        Box *b = &t->box[t->leaves + j];
-        const int64_t s = j * BV_LEAF, e = j < full ? s + BV_LEAF : s + t->p.m % BV_LEAF;
+    const int64_t nsub = t->leaves * (BV_LEAF / BV_SUB);
+    for (int64_t k = 0; k < nsub; k++) {
+        Box *b = &t->sub[k];
+        const int64_t s = k * BV_SUB, e = s + BV_SUB < t->p.m ? s + BV_SUB : t->p.m;
         for (int a = 0; a < 3; a++) {
             double lo = INFINITY, hi = -INFINITY;
-            if (j < full && BV_LEAF % 8 == 0) {
-                double l[8], h[8];
-                for (int u = 0; u < 8; u++) l[u] = h[u] = v[a][s + u];
-                for (int64_t k = s + 8; k < e; k += 8)
-                    for (int u = 0; u < 8; u++) {
-                        const double x = v[a][k + u];
-                        l[u] = x < l[u] ? x : l[u];
-                        h[u] = x > h[u] ? x : h[u];
-                    }
-                for (int u = 0; u < 8; u++) {
-                    lo = l[u] < lo ? l[u] : lo;
-                    hi = h[u] > hi ? h[u] : hi;
-                }
-            } else if (j <= full) {
-                for (int64_t i = s; i < e; i++) {
-                    lo = v[a][i] < lo ? v[a][i] : lo;
-                    hi = v[a][i] > hi ? v[a][i] : hi;
-                }
+            for (int64_t i = s; i < e; i++) {
+                lo = v[a][i] < lo ? v[a][i] : lo;
+                hi = v[a][i] > hi ? v[a][i] : hi;
+            }
+            b->lo[a] = lo;
+            b->hi[a] = hi;
+        }
+    }
+    for (int64_t j = 0; j < t->leaves; j++) {
+        Box *b = &t->box[t->leaves + j];
+        const Box *u = &t->sub[j * (BV_LEAF / BV_SUB)];
+        for (int a = 0; a < 3; a++) {
+            double lo = u[0].lo[a], hi = u[0].hi[a];
+            for (int k = 1; k < BV_LEAF / BV_SUB; k++) {
+                lo = u[k].lo[a] < lo ? u[k].lo[a] : lo;
+                hi = u[k].hi[a] > hi ? u[k].hi[a] : hi;
             }
             b->lo[a] = lo;
             b->hi[a] = hi;
@@ -891,11 +893,12 @@ static int bvh_build(Bvh *t, const double *r, int64_t m, int want_rep)
     int64_t P = 1;
     while (P < nl) P *= 2;
     t->leaves = P;
-    t->box = (Box *)malloc((size_t)(2 * P) * sizeof(Box));
+    t->box = (Box *)malloc((size_t)(2 * P + P * (BV_LEAF / BV_SUB)) * sizeof(Box));
     if (!t->box) {
         sorted_free(&t->p);
         return -1;
     }
+    t->sub = t->box + 2 * P;
     leaf_boxes(t);
     for (int64_t i = P - 1; i >= 1; i--) {
         const Box *l = &t->box[2 * i], *r2 = &t->box[2 * i + 1];
@@ -973,6 +976,16 @@ NN1_INLINE int group_near(const Box *bx, const double *NN1_RESTRICT qx,
     return any;
 }
 
+/* the largest of the GROUP values (pairwise, element by element: no lane by lane reads) */
+NN1_INLINE double group_max(const double *v)
+{
+    double m[GROUP / 2];
+    for (int i = 0; i < GROUP / 2; i++) m[i] = v[i + GROUP / 2] > v[i] ? v[i + GROUP / 2] : v[i];
+    for (int w = GROUP / 4; w > 0; w /= 2)
+        for (int i = 0; i < w; i++) m[i] = m[i + w] > m[i] ? m[i + w] : m[i];
+    return m[0];
+}
+
 typedef struct {
     double gap;
     int64_t node;
@@ -1011,7 +1024,9 @@ NN1_INLINE Pending heap_pop(Pending *h, int64_t *n)
 /* out[u] = the smallest key of query u (of the sorted queries qs) over the tree t. A group's
  * nodes come off a heap by their gap to the group's box; u, the worst best key of the group,
  * bounds every one of its answers, so once the nearest node left is not nearer than u no
- * point left can beat any of them. heap: room for 2 * leaves entries (a node is pushed once). */
+ * point left can beat any of them. Of a leaf, only the blocks near enough to some query (their
+ * gap below its best key) are scanned. heap: room for 2 * leaves entries (a node is pushed
+ * once). */
 NN1_CLONES
 static void bvh_query(const Bvh *t, const Sorted *qs, double *out, Pending *heap)
 {
@@ -1048,11 +1063,15 @@ static void bvh_query(const Bvh *t, const Sorted *qs, double *out, Pending *heap
                     const double g = box_box_gap(&t->box[c], &gb);
                     if (g < u) heap_push(heap, &nh, g, c);
                 }
-            } else if (group_near(&t->box[e.node], qx, qy, qz, best)) {
-                const int64_t j0 = (e.node - P) * BV_LEAF;
-                group_min(t->p.xs, t->p.ys, t->p.zs, 1, j0, j0 + BV_LEAF, qx, qy, qz, best);
-                u = best[0];
-                for (int i = 1; i < GROUP; i++) u = best[i] > u ? best[i] : u;
+            } else {
+                if (!group_near(&t->box[e.node], qx, qy, qz, best)) continue;
+                /* its blocks, each if near enough to some query */
+                const int64_t k0 = (e.node - P) * (BV_LEAF / BV_SUB);
+                for (int64_t k = k0; k < k0 + BV_LEAF / BV_SUB; k++)
+                    if (group_near(&t->sub[k], qx, qy, qz, best))
+                        group_min(t->p.xs, t->p.ys, t->p.zs, 1, k * BV_SUB, (k + 1) * BV_SUB, qx,
+                                  qy, qz, best);
+                u = group_max(best);
             }
         }
         memcpy(out + g0, best, (size_t)ng * sizeof(double));

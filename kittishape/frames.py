@@ -8,6 +8,7 @@ ones, as the paper does). The transform is kept, so every output can go back to 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -75,43 +76,65 @@ class ScanIndex:
     """A scan's points bucketed by a coarse xy grid (``cell`` metres), built once per scan, so
     that each box's crop looks at the points of the few cells around it instead of all of them.
 
-    :meth:`candidates` returns indices in ascending order, a superset of every point within
-    ``reach`` of the centre in xy: the crop then runs its exact test on those rows only, and
-    gets the same points in the same order as from the whole scan.
+    :meth:`candidates` returns indices (in ascending order unless asked otherwise), a superset
+    of every point within ``reach`` of the centre in xy: the crop then runs its exact test on
+    those rows only, and gets the same points in the same order as from the whole scan.
     """
 
-    CLIP = 4096  # cells either side of the origin (16 km); points beyond share the edge cells
+    CLIP = 4096  # cells either side of the origin; points beyond share the edge cells
+    MAX_CELLS = 1 << 16  # the grid's cells at most (for the default cell size)
 
-    def __init__(self, scan_xyz: np.ndarray, cell: float = 4.0) -> None:
-        self.cell = float(cell)
-        i, j = self._cells(scan_xyz[:, 0], scan_xyz[:, 1])
-        # a grid just large enough for this scan: cells (lo_i + a, lo_j + b)
-        self.lo = (int(i.min()), int(j.min())) if len(i) else (0, 0)
-        self.shape = ((int(i.max()) - self.lo[0] + 1, int(j.max()) - self.lo[1] + 1)
-                      if len(i) else (1, 1))
+    def __init__(self, scan_xyz: np.ndarray, cell: float | None = None) -> None:
+        """``cell``: the grid's cell in metres; None: 2 m, or coarser (doubling, at most 16
+        times) while the grid would have more than :attr:`MAX_CELLS` cells (a scan spanning
+        kilometres). Any cell gives the same crops; small ones hand the crop fewer candidates."""
+        xy = np.asarray(scan_xyz[:, :2], np.float64)
+        self.cell = 2.0 if cell is None else float(cell)
+        for _ in range(17):
+            ij = self._cells(xy)
+            i, j = ij[:, 0], ij[:, 1]
+            # a grid just large enough for this scan: cells (lo_i + a, lo_j + b)
+            self.lo = (int(i.min()), int(j.min())) if len(i) else (0, 0)
+            self.shape = ((int(i.max()) - self.lo[0] + 1, int(j.max()) - self.lo[1] + 1)
+                          if len(i) else (1, 1))
+            if cell is not None or self.shape[0] * self.shape[1] <= self.MAX_CELLS:
+                break
+            self.cell *= 2
         key = (i - self.lo[0]) * self.shape[1] + (j - self.lo[1])
-        self.order = np.argsort(key, kind="stable")
+        # the same stable order from 16-bit keys where they fit (NumPy's radix sort)
+        small = self.shape[0] * self.shape[1] <= 1 << 16
+        self.order = np.argsort(key.astype(np.uint16) if small else key, kind="stable")
         counts = np.bincount(key, minlength=self.shape[0] * self.shape[1])
         self.start = np.concatenate([[0], np.cumsum(counts)])
 
-    def _cells(self, x, y) -> tuple[np.ndarray, np.ndarray]:
-        f = [np.floor(np.asarray(v, np.float64) / self.cell) for v in (x, y)]
-        i, j = (np.clip(v, -self.CLIP, self.CLIP).astype(np.int64) for v in f)
-        return i, j
+    def _cells(self, xy: np.ndarray) -> np.ndarray:
+        """(N, 2) x, y → (N, 2) int64 cells: floor(v / cell) in float64, clipped."""
+        f = np.asarray(xy, np.float64) / self.cell  # a new array: floored in place
+        np.floor(f, out=f)
+        np.clip(f, -self.CLIP, self.CLIP, out=f)
+        return f.astype(np.int64)
 
-    def candidates(self, cx: float, cy: float, reach: float) -> np.ndarray:
-        """Ascending indices of the points in the cells within ``reach`` (+ one cell) of
-        (cx, cy)."""
-        (i0, j0), (i1, j1) = (self._cells(cx - reach, cy - reach),
-                              self._cells(cx + reach, cy + reach))
+    def _cell(self, v: float) -> int:
+        """One coordinate's cell, as :meth:`_cells` (floats: no array round trip)."""
+        f = float(v) / self.cell
+        if not math.isfinite(f):
+            return int(self._cells(np.array([[v, v]]))[0, 0])
+        return min(max(math.floor(f), -self.CLIP), self.CLIP)
+
+    def candidates(self, cx: float, cy: float, reach: float, ordered: bool = True) -> np.ndarray:
+        """Indices of the points in the cells within ``reach`` (+ one cell) of (cx, cy):
+        ascending, or (``ordered=False``) cell by cell, for a caller that filters first."""
         rows, cols = self.shape
-        i0, i1 = max(int(i0) - 1 - self.lo[0], 0), min(int(i1) + 1 - self.lo[0], rows - 1)
-        j0, j1 = max(int(j0) - 1 - self.lo[1], 0), min(int(j1) + 1 - self.lo[1], cols - 1)
+        i0 = max(self._cell(cx - reach) - 1 - self.lo[0], 0)
+        i1 = min(self._cell(cx + reach) + 1 - self.lo[0], rows - 1)
+        j0 = max(self._cell(cy - reach) - 1 - self.lo[1], 0)
+        j1 = min(self._cell(cy + reach) + 1 - self.lo[1], cols - 1)
         if i0 > i1 or j0 > j1:
             return np.zeros(0, np.int64)
         parts = [self.order[self.start[i * cols + j0]:self.start[i * cols + j1 + 1]]
                  for i in range(i0, i1 + 1)]
-        return np.sort(np.concatenate(parts))
+        found = np.concatenate(parts)
+        return np.sort(found) if ordered else found
 
 
 def crop_box(scan_xyz: np.ndarray, row: TrackRow, calib: Calib, cfg: CropConfig,
@@ -130,10 +153,13 @@ def crop_box(scan_xyz: np.ndarray, row: TrackRow, calib: Calib, cfg: CropConfig,
     diag = box_diagonal(row)
     # cheap cylinder pre-filter in velodyne xy before the full transform
     reach = diag / 2 + cfg.margin
-    if index is not None:
-        scan_xyz = scan_xyz[index.candidates(o2v[0, 3], o2v[1, 3], reach)]
-    d = scan_xyz[:, :2] - o2v[:2, 3]
-    near = scan_xyz[(d * d).sum(axis=1) <= reach * reach]
+    if index is None:
+        d = scan_xyz[:, :2] - o2v[:2, 3]
+        near = scan_xyz[(d * d).sum(axis=1) <= reach * reach]
+    else:  # the same test on the candidates only; the few that pass back in scan order
+        cand = index.candidates(o2v[0, 3], o2v[1, 3], reach, ordered=False)
+        d = scan_xyz[cand, :2] - o2v[:2, 3]
+        near = scan_xyz[np.sort(cand[(d * d).sum(axis=1) <= reach * reach])]
     obj = transform(near.astype(np.float64), np.linalg.inv(o2v))
     keep = points_in_box(obj, row.l, row.w, row.h, cfg.margin)
     if cfg.ground > 0:
