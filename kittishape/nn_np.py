@@ -13,8 +13,10 @@ Two implementations, one result:
   2048 × 2048, k = 9 graph (one core). The nearest-neighbour keys alone (:func:`nn_sq_np`,
   :func:`chamfer_np`) take the kernel's k = 1 path instead: a tree of boxes over the distinct
   points in Morton order, queries 16 at a time, pruned by gaps summed as keys are (no margin
-  needed); the same float64 keys, about 0.15 ms for a 2048 × 2048 pass of car completions
-  (0.6 ms on the grid), 0.3 ms for both ways of a Chamfer distance.
+  needed); the same float64 keys. A 2048 × 2048 Chamfer distance (both ways, one call): about
+  0.2 ms between ``raw`` outputs (1.4–1.7 ms on the grid: partial crops full of copies), 0.4–0.6
+  ms between ``accumulate`` outputs (1.0–1.5 ms), 0.5 ms between two full surface samples of a
+  car (0.85 ms).
 - scipy's ``cKDTree`` (the fallback without a compiler; part A's path): ``k + 4`` candidates per
   query, keys recomputed and sorted, rows that could cut through a tie redone by brute force.
 
@@ -35,6 +37,8 @@ _MARGIN = 4  # candidates beyond k (1 for k = 1): absorb ties at the k-th key wi
 _CHUNK = 1 << 22  # float64 entries of one dense block (32 MiB): bounds the reference's memory
 _TREE_EPS = 1e-9  # relative slack between cKDTree's own float64 distances and the keys
 _NATIVE = _nn_native is not None  # tests switch the kernel off to check the fallback
+# the kernel's k = 1 path (a stale build without it: the grid's knn with k = 1, the same keys)
+_K1 = _nn_native is not None and hasattr(_nn_native, "chamfer")
 
 
 def _tree(points: np.ndarray):
@@ -93,7 +97,7 @@ def nn_sq_np(query: np.ndarray, ref: np.ndarray) -> np.ndarray:
     if len(q) == 0 or len(r) == 0:
         return np.full(len(q), np.nan)
     _finite(q, r)
-    if _NATIVE:  # the kernel's k = 1 path: the same keys, without the top-k bookkeeping
+    if _NATIVE and _K1:  # the kernel's k = 1 path: the same keys, no top-k bookkeeping
         out = np.empty(len(q), np.float64)
         _nn_native.nn_sq(q, r, len(q), len(r), out)
         return out
@@ -117,7 +121,7 @@ def chamfer_np(a: np.ndarray, b: np.ndarray, workers: int = 1) -> float:
     for name, x in (("a", a), ("b", b)):
         if x.ndim != 2 or x.shape[1] != 3 or len(x) == 0:
             raise ValueError(f"chamfer_np: {name} must be (N, 3) with N ≥ 1, got {x.shape}")
-    if not _NATIVE:
+    if not (_NATIVE and _K1):
         return float(nn_sq_np(a, b).mean()) + float(nn_sq_np(b, a).mean())
     _finite(a, b)
     ab = np.empty(len(a), np.float64)

@@ -300,8 +300,7 @@ def test_neighbour_kernel_threads_change_nothing():
 
 # ---------------------------------------------------------------- the k = 1 kernel (nn_sq, chamfer)
 
-NN1 = pytest.mark.skipif(nn_np._nn_native is None or not hasattr(nn_np._nn_native, "nn_sq"),
-                         reason="the neighbour kernel is not built")
+NN1 = pytest.mark.skipif(not nn_np._K1, reason="the neighbour kernel is not built")
 
 
 def brute_nn_sq(q: np.ndarray, r: np.ndarray) -> np.ndarray:
