@@ -578,6 +578,22 @@ static void *run_job(void *arg)
     return NULL;
 }
 
+/* Run fn over jobs[0 .. threads) (each `size` bytes): jobs 1.. on their own threads (inline where
+ * a thread cannot start), job 0 on the caller's; returns once all are done. */
+static void run_threads(void *(*fn)(void *), void *jobs, size_t size, int threads)
+{
+    pthread_t tid[64];
+    int started[64] = {0};
+    char *base = (char *)jobs;
+    for (int t = 1; t < threads; t++)
+        started[t] = pthread_create(&tid[t], NULL, fn, base + (size_t)t * size) == 0;
+    for (int t = 1; t < threads; t++)
+        if (!started[t]) fn(base + (size_t)t * size); /* no thread: do its share here */
+    fn(base);
+    for (int t = 1; t < threads; t++)
+        if (started[t]) pthread_join(tid[t], NULL);
+}
+
 static PyObject *knn(PyObject *self, PyObject *args)
 {
     Py_buffer qb, rb, ib, kb;
@@ -602,8 +618,6 @@ static PyObject *knn(PyObject *self, PyObject *args)
         if (threads > b) threads = (int)(b > 0 ? b : 1);
         if (threads > 64) threads = 64;
         Job jobs[64];
-        pthread_t tid[64];
-        int started[64] = {0};
         int failed = 0;
         Py_BEGIN_ALLOW_THREADS
         for (int t = 0; t < threads; t++) {
@@ -619,13 +633,7 @@ static PyObject *knn(PyObject *self, PyObject *args)
             jb->key = (double *)kb.buf;
             jb->failed = 0;
         }
-        for (int t = 1; t < threads; t++)
-            started[t] = pthread_create(&tid[t], NULL, run_job, &jobs[t]) == 0;
-        for (int t = 1; t < threads; t++)
-            if (!started[t]) run_job(&jobs[t]); /* no thread: do its share here */
-        run_job(&jobs[0]);
-        for (int t = 1; t < threads; t++)
-            if (started[t]) pthread_join(tid[t], NULL);
+        run_threads(run_job, jobs, sizeof(Job), threads);
         for (int t = 0; t < threads; t++) failed |= jobs[t].failed;
         Py_END_ALLOW_THREADS
         if (failed) {
@@ -1564,8 +1572,6 @@ static PyObject *icp(PyObject *self, PyObject *args)
         if (threads > b) threads = (int)(b > 0 ? b : 1);
         if (threads > 64) threads = 64;
         IcpJob jobs[64];
-        pthread_t tid[64];
-        int started[64] = {0};
         int failed = 0;
         Py_BEGIN_ALLOW_THREADS
         for (int t = 0; t < threads; t++) {
@@ -1581,13 +1587,7 @@ static PyObject *icp(PyObject *self, PyObject *args)
             jb->c1 = b * (t + 1) / threads;
             jb->failed = 0;
         }
-        for (int t = 1; t < threads; t++)
-            started[t] = pthread_create(&tid[t], NULL, run_icp, &jobs[t]) == 0;
-        for (int t = 1; t < threads; t++)
-            if (!started[t]) run_icp(&jobs[t]); /* no thread: do its share here */
-        run_icp(&jobs[0]);
-        for (int t = 1; t < threads; t++)
-            if (started[t]) pthread_join(tid[t], NULL);
+        run_threads(run_icp, jobs, sizeof(IcpJob), threads);
         for (int t = 0; t < threads; t++) failed |= jobs[t].failed;
         Py_END_ALLOW_THREADS
         if (failed) {
