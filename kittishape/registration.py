@@ -31,6 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from kittishape.sim.pose_error import rotation_angle, yaw_of
+
 try:
     from kittishape import _nn_native
 except ImportError:  # built without a C compiler: refine_poses loops over refine_pose
@@ -60,7 +62,7 @@ def tilt_deg(rot: np.ndarray) -> float:
 
 def _level(r: np.ndarray) -> np.ndarray:
     """(B, 3, 3) the rotations about z with the yaw of each of ``r`` (B, 3, 3): roll, pitch 0."""
-    yaw = np.arctan2(r[:, 1, 0], r[:, 0, 0])
+    yaw = yaw_of(r)
     c, s = np.cos(yaw), np.sin(yaw)
     out = np.zeros_like(r)
     out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = c, -s, s, c
@@ -116,17 +118,27 @@ def refine_pose(source: np.ndarray, target: np.ndarray, rot: np.ndarray, trans: 
         moved = np.sqrt(np.mean(((y @ dr.T + dt) - y) ** 2))
         if moved < cfg.tol:
             break
-    if upright:  # keep the T-Net's centre: yaw applied about it (see the module docstring)
-        if cfg.level:
-            r = _level(r[None])[0]
-        t = (r @ r0.T) @ t0
-    step = r @ r0.T  # the correction, in the canonical frame
-    angle = math.degrees(math.acos(float(np.clip((np.trace(step) - 1.0) / 2.0, -1.0, 1.0))))
+    rs, ts, ok = _finish(r[None], t[None], r0[None], t0[None], np.array([upright]),
+                         np.array([np.all(np.isfinite(r))]), cfg)
+    return rs[0], ts[0], bool(ok[0])
+
+
+def _finish(r: np.ndarray, t: np.ndarray, r0: np.ndarray, t0: np.ndarray, up: np.ndarray,
+            valid: np.ndarray, cfg: PoseRefineConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """After the ICP iterations, (B, 3, 3) / (B, 3) each: upright objects keep the T-Net's
+    centre (their yaw applied about it) and are levelled; corrections beyond the config's bounds,
+    non-finite results and objects not ``valid`` (B,) are refused. Returns rots, trans, accepted."""
+    if cfg.level:
+        r = np.where(up[:, None, None], _level(r), r)
+    step = r @ r0.transpose(0, 2, 1)  # the corrections, in the canonical frame
+    t = np.where(up[:, None], (step @ t0[:, :, None])[:, :, 0], t)
+    angle = np.degrees(rotation_angle(step))
     # where the input frame's origin lands, before and after: the shift of the box centre
-    if (angle > cfg.max_rot_deg or np.linalg.norm(r.T @ t - r0.T @ t0) > cfg.max_shift
-            or not np.all(np.isfinite(r))):
-        return r0, t0, False
-    return r, t, True
+    shift = np.linalg.norm((r.transpose(0, 2, 1) @ t[:, :, None] - r0.transpose(0, 2, 1)
+                            @ t0[:, :, None])[:, :, 0], axis=1)
+    ok = (valid & ~(angle > cfg.max_rot_deg) & ~(shift > cfg.max_shift)
+          & np.isfinite(r).all(axis=(1, 2)))
+    return np.where(ok[:, None, None], r, r0), np.where(ok[:, None], t, t0), ok
 
 
 def refine_poses(sources: list[np.ndarray], targets: np.ndarray, rots: np.ndarray,
@@ -169,15 +181,4 @@ def refine_poses(sources: list[np.ndarray], targets: np.ndarray, rots: np.ndarra
     r, t = r0.copy(), t0.copy()
     _nn_native.icp(src, n_valid, tgt, b, n, m, r, t, up.astype(np.int64),
                    max(0, int(cfg.iterations)), float(cfg.tol), max(1, int(workers)))
-    # upright: keep the T-Net's centre, the yaw applied about it (see the module docstring)
-    if cfg.level:
-        r = np.where(up[:, None, None], _level(r), r)
-    step = r @ r0.transpose(0, 2, 1)  # the corrections, in the canonical frame
-    t = np.where(up[:, None], (step @ t0[:, :, None])[:, :, 0], t)
-    cos = np.clip((np.trace(step, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-    angle = np.degrees(np.arccos(cos))
-    shift = np.linalg.norm((r.transpose(0, 2, 1) @ t[:, :, None] - r0.transpose(0, 2, 1)
-                            @ t0[:, :, None])[:, :, 0], axis=1)
-    ok = ((n_valid >= 3) & ~(angle > cfg.max_rot_deg) & ~(shift > cfg.max_shift)
-          & np.isfinite(r).all(axis=(1, 2)))
-    return np.where(ok[:, None, None], r, r0), np.where(ok[:, None], t, t0), ok
+    return _finish(r, t, r0, t0, up, n_valid >= 3, cfg)
