@@ -128,8 +128,6 @@ def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, mi
     cannot be read fails and the others go on. Exit status: 0 all done, 1 a sequence failed,
     2 a usage error.
     """
-    import pandas as pd
-
     from kittishape.batch import (
         EMBEDDED_DEFAULT_SEQS,
         BatchOptions,
@@ -138,7 +136,6 @@ def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, mi
         parse_seqs,
         run_batch,
     )
-    from kittishape.consistency import format_summary, summarise
     from kittishape.frames import CropConfig
     from kittishape.pipeline import PipelineConfig
 
@@ -174,6 +171,10 @@ def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, mi
     result = run_batch(cfg, seqs, opts, points=n_points)
     done = [o for o in result.outcomes if o.summary is not None]
     if not quiet:
+        import pandas as pd
+
+        from kittishape.consistency import format_summary, summarise
+
         cons = [pd.read_csv(o.summary.out_dir / "consistency.csv") for o in done
                 if (o.summary.out_dir / "consistency.csv").is_file()]
         if cons:
@@ -574,7 +575,9 @@ def make_template(data, out, shapes, n_select, seed, quiet) -> None:
               help="Benchmark the network (--no-model: only reading + cropping).")
 @click.option("--end-to-end/--no-end-to-end", "e2e", default=True, show_default=True,
               help="Time `kittishape complete` on a dense simulated sequence made for it.")
-@click.option("--e2e-frames", type=click.IntRange(1), default=30, show_default=True)
+@click.option("--e2e-frames", type=click.IntRange(1), default=100, show_default=True,
+              help="Frames of the simulated sequence (100 x 24 cars: the dense sequence of the "
+              "speed figures, `kittishape simulate --frames 100 --cars 24 --seed 3`).")
 @click.option("--e2e-cars", type=click.IntRange(1), default=24, show_default=True)
 @click.option("--e2e-methods", default="temporal,accumulate,raw", show_default=True)
 def benchmark(weights, preset, root, seq, tracks, batches, reps, model, e2e, e2e_frames,

@@ -241,7 +241,7 @@ def run_complete(args: list[str]) -> tuple[float, float]:
 
 
 def bench_end_to_end(net: TemporalCompletionNet | None, weights: Path | None,
-                     methods=("temporal", "accumulate", "raw"), frames: int = 30,
+                     methods=("temporal", "accumulate", "raw"), frames: int = 100,
                      cars: int = 24, seed: int = 3, precisions=("fp32",),
                      workdir: Path | None = None) -> tuple[list[dict], dict]:
     """The whole ``complete`` pipeline, one child process per method, on a dense simulated

@@ -30,3 +30,23 @@ def test_failed_write_keeps_the_old_file(tmp_path):
         atomic_write_bytes(p, "not bytes")  # type: ignore[arg-type]
     assert p.read_bytes() == b"old"
     assert [q.name for q in tmp_path.iterdir()] == ["b.bin"]
+
+
+def test_leftover_temp_names_are_skipped_and_folders_made(tmp_path, monkeypatch):
+    import threading
+
+    import kittishape.formats.atomic as atomic
+
+    p = tmp_path / "new" / "deeper" / "c.bin"
+    monkeypatch.setattr(atomic, "_calls", iter(range(5)))
+    atomic_write_bytes(p, b"x")  # name 0, and the folders made on the way
+    assert [q.name for q in p.parent.iterdir()] == ["c.bin"]
+    # a killed run of a process with this pid and thread left the next two names behind
+    head = f".c.bin.{os.getpid()}-{threading.get_ident()}-"
+    for k in (1, 2):
+        (p.parent / f"{head}{k}{atomic.TEMP_SUFFIX}").write_bytes(b"stale")
+    atomic_write_bytes(p, b"y" * 100_000)  # takes name 3
+    assert p.read_bytes() == b"y" * 100_000
+    assert sorted(q.name for q in p.parent.iterdir()) == sorted(
+        ["c.bin", f"{head}1.tmp", f"{head}2.tmp"])
+    assert atomic.remove_stale_temps(tmp_path) == 2

@@ -277,7 +277,7 @@ def test_read_only_output_folder_is_one_line(tiny_root, tmp_path, monkeypatch):
     def denied(*a, **k):  # what a read-only folder does (the tests may run as root)
         raise PermissionError(13, "Permission denied")
 
-    monkeypatch.setattr(atomic.tempfile, "mkstemp", denied)
+    monkeypatch.setattr(atomic, "_create_temp", denied)
     line = one_line(run(*base(tiny_root, tmp_path / "o")), 2)
     assert "cannot write" in line and "config.json" in line and "Permission denied" in line
 

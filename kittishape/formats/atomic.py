@@ -6,8 +6,9 @@ partial target; :func:`remove_stale_temps` clears those (the pipeline calls it u
 
 from __future__ import annotations
 
+import itertools
 import os
-import tempfile
+import threading
 from pathlib import Path
 
 from kittishape.errors import UserError
@@ -18,23 +19,57 @@ TEMP_SUFFIX = ".tmp"
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` so that readers see either the old file or the whole new one."""
     path = Path(path)
+    view = memoryview(data)  # a str fails here, before any file exists
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TEMP_SUFFIX)
+        fd, tmp = _create_temp(path)
     except OSError as e:
         raise UserError(f"cannot write {path} ({e.strerror or e})") from None
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        # mkstemp creates 0600; give the file the permissions a plain open() would
-        os.chmod(tmp, 0o666 & ~_umask())
+        try:
+            while view:  # a regular file takes it all at once, short of an error
+                view = view[os.write(fd, view):]
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
     except OSError as e:
-        Path(tmp).unlink(missing_ok=True)
+        _unlink(tmp)
         raise UserError(f"cannot write {path} ({e.strerror or e})") from None
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        _unlink(tmp)
         raise
+
+
+_FLAGS = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0) | getattr(
+    os, "O_CLOEXEC", 0)
+_calls = itertools.count()
+
+
+def _create_temp(path: Path) -> tuple[int, str]:
+    """Open a new temporary file beside ``path`` (creating its folder if need be): its fd and
+    name. The name is unique to this process, thread and call, and O_EXCL refuses one that a
+    killed run left behind, so no random names are drawn; mode 0o666 under the umask, as a
+    plain open() gives (what tempfile's 0o600 would need a chmod for)."""
+    head = f"{path.parent}{os.sep}.{path.name}.{os.getpid()}-{threading.get_ident()}-"
+    made = False
+    for _ in range(100):
+        tmp = f"{head}{next(_calls)}{TEMP_SUFFIX}"
+        try:
+            return os.open(tmp, _FLAGS, 0o666), tmp
+        except FileExistsError:
+            continue
+        except FileNotFoundError:
+            if made:
+                raise
+            path.parent.mkdir(parents=True, exist_ok=True)
+            made = True
+    raise FileExistsError(17, "no free temporary name", head)
+
+
+def _unlink(tmp: str) -> None:
+    try:
+        os.unlink(tmp)
+    except OSError:
+        pass
 
 
 def remove_stale_temps(folder: Path) -> int:
@@ -48,12 +83,6 @@ def remove_stale_temps(folder: Path) -> int:
             p.unlink(missing_ok=True)
             n += 1
     return n
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def atomic_write_text(path: Path, text: str) -> None:
