@@ -398,7 +398,7 @@ def make_data(out, n_train, n_val, n_test, seed, workers, dense, quiet) -> None:
 @cli.command()
 @click.option("--stage", type=click.IntRange(1, 3), required=True,
               help="1: alignment + completion; 2: refinement (stage 1 frozen); 3: whole "
-                   "pipeline on 3-frame sequences.")
+                   "pipeline on multi-frame sequences (--frames).")
 @click.option("--data", type=click.Path(path_type=Path), default=Path("data_cache/simcars"),
               show_default=True, help="Dataset from kittishape make-data.")
 @click.option("--run", "run_dir", type=click.Path(path_type=Path), default=Path("runs/train"),
