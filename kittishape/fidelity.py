@@ -69,8 +69,11 @@ def to_tracker_frame(points: np.ndarray, rotvec: np.ndarray, t: np.ndarray) -> n
         rotvec: (3,) the alignment's rotation vector (``align_r*`` in ``frames.csv``).
         t: (3,) its translation (``align_t*``).
     """
-    r = rotvec_to_matrix(np.nan_to_num(np.asarray(rotvec, float)))
-    return (np.asarray(points, np.float64) - np.nan_to_num(np.asarray(t, float))) @ r
+    rv = np.nan_to_num(np.asarray(rotvec, float))
+    tt = np.nan_to_num(np.asarray(t, float))
+    if not rv.any() and not tt.any():  # a method that does not align: the same numbers
+        return np.array(points, np.float64)
+    return (np.asarray(points, np.float64) - tt) @ rotvec_to_matrix(rv)
 
 
 def alignment_of(row) -> tuple[np.ndarray, np.ndarray]:

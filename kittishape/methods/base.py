@@ -15,6 +15,8 @@ import numpy as np
 
 from kittishape.frames import NormalisedFrame
 
+_EYE = np.eye(3)
+
 
 @dataclass
 class Completion:
@@ -32,6 +34,8 @@ class Completion:
 
     def to_tracker_frame(self) -> np.ndarray:
         """(M, 3) the output in the tracker box's normalised frame: R⁻¹ (points − t)."""
+        if not np.any(self.translation) and np.array_equal(self.rotation, _EYE):
+            return self.points.astype(np.float64)  # no alignment: the same numbers
         return (self.points.astype(np.float64) - self.translation) @ self.rotation
 
 
