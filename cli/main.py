@@ -201,6 +201,17 @@ def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, mi
         sys.exit(1)
 
 
+def _slack(spec: str) -> tuple[float, float, float]:
+    """``--box-slack L,W,H`` → three factors in [0, 1] (UserError otherwise)."""
+    try:
+        vals = tuple(float(x) for x in spec.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 3 or not all(0.0 <= v <= 1.0 for v in vals):
+        raise UserError(f"--box-slack {spec!r}: give three numbers in [0, 1], e.g. 0.04,0.1,0.05")
+    return vals  # type: ignore[return-value]
+
+
 def _seq_list(seqs: list[int]) -> str:
     return ", ".join(f"{s:04d}" for s in seqs[:5]) + (", ..." if len(seqs) > 5 else "")
 
@@ -427,14 +438,19 @@ def make_data(out, n_train, n_val, n_test, seed, workers, dense, quiet) -> None:
 @click.option("--rot-weight", type=click.FloatRange(0), default=1.0, show_default=True,
               help="Weight of the direct rotation loss ||R - R*||_F^2 on the alignment T-Nets "
               "(stages 1 and 3; 0: the EMD on aligned points alone, as the paper).")
+@click.option("--box-slack", default="0,0,0", show_default=True, metavar="L,W,H",
+              help="KITTI-like boxes looser than the car: each axis enlarged by a factor "
+              "uniform in [1, 1 + slack] (e.g. 0.04,0.10,0.05 for mirrors, bumpers and roof "
+              "loads inside a box); 0,0,0: boxes fit the body.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--quiet", "-q", is_flag=True)
 def train(stage, data, run_dir, steps, batch_size, lr, preset, kind, error, frames, precision,
-          init, device, until, rot_weight, seed, quiet) -> None:
+          init, device, until, rot_weight, box_slack, seed, quiet) -> None:
     """Train one stage of the temporal completion network (resumes from RUN/stageK.ckpt)."""
     from kittishape.train import LossWeights, TrainConfig
     from kittishape.train import train as run_train
 
+    slack = _slack(box_slack)
     if init is None and stage > 1:
         init = run_dir / f"stage{stage - 1}.safetensors"
         if not init.is_file():
@@ -444,7 +460,7 @@ def train(stage, data, run_dir, steps, batch_size, lr, preset, kind, error, fram
                                 batch_size=batch_size, lr=lr, preset=preset, kind=kind,
                                 error=error, frames=frames, precision=precision, seed=seed,
                                 init=str(init) if init else None, device=device,
-                                until=until),
+                                until=until, box_slack=slack),
                     LossWeights(rot=rot_weight), quiet=quiet)
     click.echo(f"stage {stage} weights -> {out}")
 

@@ -58,6 +58,28 @@ def test_kitti_error_statistics():
     assert 0.005 < np.std(scales) < 0.05
 
 
+def test_box_slack_loosens_kitti_boxes_and_draws_nothing_by_default():
+    from kittishape.sim.tracker import TrackerNoise
+
+    v, gt, dims = _car_view(200)
+    base = observe([v], gt, dims, "kitti", np.random.default_rng(5), 64)
+    same = observe([v], gt, dims, "kitti", np.random.default_rng(5), 64, noise=TrackerNoise())
+    np.testing.assert_array_equal(base.partial, same.partial)  # (0, 0, 0): the old stream
+    slack = (0.04, 0.10, 0.05)
+    ratios = []
+    for s in range(300):
+        plain = observe([v], gt, dims, "kitti", np.random.default_rng(s), 64)
+        loose = observe([v], gt, dims, "kitti", np.random.default_rng(s), 64,
+                        noise=TrackerNoise(box_slack=slack))
+        # the same size error, then each axis enlarged by 1 + U(0, slack)
+        ratios.append((loose.box[0] * loose.diag) / (plain.box[0] * plain.diag))
+    ratios = np.array(ratios)
+    assert (ratios >= 1.0 - 1e-6).all() and (ratios <= 1.0 + np.array(slack) + 1e-6).all()
+    np.testing.assert_allclose(ratios.mean(0), 1.0 + np.array(slack) / 2, atol=0.01)
+    # the shape did not change: only the box around it (the truth shrinks with the diagonal)
+    np.testing.assert_allclose(loose.gt * loose.scale, gt, rtol=1e-5)
+
+
 def test_paper_disturbance_bounds():
     v, gt, dims = _car_view()
     ob = observe([v] * 20, gt, dims, "paper", np.random.default_rng(2), 64)

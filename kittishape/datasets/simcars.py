@@ -28,6 +28,7 @@ from kittishape.sim.pose_error import (  # noqa: F401  (re-exported: the loader'
     observe,
     pick_model,
 )
+from kittishape.sim.tracker import TrackerNoise
 
 SHARD = 64
 SPLIT_BASE = {"train": 1_000_000, "val": 2_000_000, "test": 3_000_000}
@@ -147,7 +148,8 @@ class SimCarsDataset(torch.utils.data.Dataset):
     def __init__(self, root: Path, split: str, n_frames: int = 3, n_points: int = 2048,
                  kind: str = "mix", disturb: bool = True, first_frames: bool = False,
                  seed: int = 0, n_input: int | None = None, limit: int | None = None,
-                 error: str = "paper") -> None:
+                 error: str = "paper", box_slack: tuple[float, float, float] = (0.0, 0.0, 0.0)
+                 ) -> None:
         files = sorted((Path(root) / split).glob("shard_*.npz"))
         if not files:
             from kittishape.errors import UserError
@@ -162,6 +164,7 @@ class SimCarsDataset(torch.utils.data.Dataset):
         self.n_frames, self.n_points, self.kind = n_frames, n_points, kind
         self.disturb, self.first_frames, self.seed = disturb, first_frames, seed
         self.n_input, self.error = n_input, error
+        self.noise = TrackerNoise(box_slack=tuple(float(x) for x in box_slack))
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -193,7 +196,8 @@ class SimCarsDataset(torch.utils.data.Dataset):
         views = [self.view(item, kind, v) for v in range(start, start + self.n_frames)]
         model = pick_model(self.error, rng) if self.disturb else "none"
         return observe(views, self.gt(item), self.dims(item), model, rng, self.n_points,
-                       crop=CropSpec() if self.disturb else None, n_input=self.n_input)
+                       crop=CropSpec() if self.disturb else None, n_input=self.n_input,
+                       noise=self.noise)
 
     def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
         ob = self.observation(item)

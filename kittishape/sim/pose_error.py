@@ -127,6 +127,8 @@ def observe(views: list[np.ndarray], gt: np.ndarray, dims: tuple[float, float, f
     d_true = float(np.linalg.norm(dims_a))
     if model == "kitti":
         size = np.exp(rng.normal(0.0, noise.size_sigma, 3))
+        if any(noise.box_slack):  # drawn only when asked: the other draws keep their stream
+            size = size * (1.0 + rng.uniform(0.0, 1.0, 3) * np.asarray(noise.box_slack))
     else:
         size = np.ones(3)
     dims_t = dims_a * size

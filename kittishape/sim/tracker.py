@@ -23,6 +23,9 @@ class TrackerNoise:
     centre_sigma_per_m: float = 0.0008  # … growing with range
     heading_sigma_deg: float = 1.5
     size_sigma: float = 0.03  # relative
+    # a box looser than the body (mirrors, bumpers, roof loads inside a label box): each axis
+    # enlarged by a factor uniform in [1, 1 + slack]; (0, 0, 0) draws nothing (training only)
+    box_slack: tuple[float, float, float] = (0.0, 0.0, 0.0)
     flip_prob_far: float = 0.15  # per frame, beyond flip_range with few points
     flip_range: float = 35.0
     drop_prob: float = 0.04  # a detection missed (the tracker then skips the frame)
