@@ -183,12 +183,13 @@ def cached_method(cfg: PipelineConfig) -> CompletionMethod:
 
 
 def run_group(cfg: PipelineConfig, keys: list[str], strict: bool, weights_sha256: str | None,
-              quiet: bool = True, label: str | None = None, say: Say | None = None
-              ) -> GroupResult:
+              quiet: bool = True, label: str | None = None, say: Say | None = None,
+              tracklets: list[Tracklet] | None = None) -> GroupResult:
     """One unit of work: stream the given tracklets of one sequence (in any process).
 
     With ``say`` None (a Dask worker) messages are sent back in the result and no progress
     bar is drawn; otherwise they go to ``say`` as they come, with a bar labelled ``label``.
+    ``tracklets``: the sequence's, when the caller (in this process) has them already.
     """
     import os
 
@@ -200,7 +201,7 @@ def run_group(cfg: PipelineConfig, keys: list[str], strict: bool, weights_sha256
             raise UserError(f"the weights at {cfg.weights} differ from the ones the run "
                             "started with (a worker sees another file?)")
         p = CompletionPipeline(cfg, quiet=quiet, method=cached_method(cfg), strict=strict,
-                               say=sink, lock=False)
+                               say=sink, lock=False, tracklets=tracklets)
         p.bars = say is not None
         if label:
             p.label = label
@@ -211,12 +212,13 @@ def run_group(cfg: PipelineConfig, keys: list[str], strict: bool, weights_sha256
     return GroupResult(stats, error, messages, os.getpid(), _LOADS)
 
 
-def finish_sequence(cfg: PipelineConfig, stats: StreamStats, error: str | None, skipped: int
+def finish_sequence(cfg: PipelineConfig, stats: StreamStats, error: str | None, skipped: int,
+                    tracklets: list[Tracklet] | None = None
                     ) -> tuple[RunSummary | None, str | None]:
     """Write a sequence's tables and run.json (in any process); returns the summary, or the
-    error that stopped it."""
+    error that stopped it. ``tracklets``: as for :func:`run_group`."""
     try:
-        p = CompletionPipeline(cfg, quiet=True, lock=False)
+        p = CompletionPipeline(cfg, quiet=True, lock=False, tracklets=tracklets)
         p.skipped = skipped
         return p.finish(stats, error), None
     except UserError as e:
@@ -342,14 +344,16 @@ def _execute_serial(plans: list[_Plan], opts: BatchOptions, sha: str | None, say
                 label = f"{plan.cfg.seq:04d} ({plan.index + 1}/{len(plans)}) {plan.cfg.method}"
             if len(plan.groups) > 1:
                 label += f" group {g + 1}/{len(plan.groups)}"
+            # the plan read this sequence's tracks and built its tracklets: not again here
             res = run_group(plan.cfg, keys, opts.strict, sha, quiet=opts.quiet, label=label,
-                            say=say)
+                            say=say, tracklets=plan.pipeline.tracklets)
             plan.stats = plan.stats.add(res.stats)
             if res.error:
                 plan.errors.append(res.error)
                 break  # the sequence failed: finish what is done, go on with the next one
         summary, err = finish_sequence(plan.cfg, plan.stats, plan.errors[0] if plan.errors
-                                       else None, plan.pipeline.skipped)
+                                       else None, plan.pipeline.skipped,
+                                       plan.pipeline.tracklets)
         outcomes[plan.cfg.seq] = _outcome(plan, summary, err, say, time.perf_counter() - t0)
 
 

@@ -217,14 +217,17 @@ class CompletionPipeline:
 
     def __init__(self, cfg: PipelineConfig, quiet: bool = False, overwrite: bool = False,
                  method: CompletionMethod | None = None, strict: bool = False,
-                 say: Say | None = None, lock: bool = True) -> None:
+                 say: Say | None = None, lock: bool = True,
+                 tracklets: list[Tracklet] | None = None) -> None:
+        """``tracklets``: the sequence's tracklets if this process has built them already for
+        the same config (else read and built on first use)."""
         self.cfg, self.quiet, self.overwrite, self.strict = cfg, quiet, overwrite, strict
         self.seq = KittiTrackingSequence(Path(cfg.root), cfg.split, cfg.seq)
         self.out_dir = Path(cfg.out) / self.seq.name
         self._method = method
         self._say = say or print_message
         self._lock = lock
-        self._tracklets: list[Tracklet] | None = None
+        self._tracklets = tracklets
         self.label = f"{self.seq.name} {cfg.method}"  # the progress bar's label
         self.bars = True  # False: no progress bar even on a terminal (a Dask worker)
         self.overlap = self.OVERLAP  # False: read, complete and write here, one by one
