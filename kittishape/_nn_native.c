@@ -594,6 +594,22 @@ static void run_threads(void *(*fn)(void *), void *jobs, size_t size, int thread
         if (started[t]) pthread_join(tid[t], NULL);
 }
 
+/* The fan-outs' thread count: at least 1, at most one per batch item and 64. */
+static int clamp_threads(int threads, Py_ssize_t b)
+{
+    if (threads < 1) threads = 1;
+    if (threads > b) threads = (int)(b > 0 ? b : 1);
+    return threads > 64 ? 64 : threads;
+}
+
+/* An entry point's result once its buffers are filled: None, or MemoryError if a worker could
+ * not allocate (called with the GIL held). */
+static PyObject *none_or_nomem(int failed)
+{
+    if (failed) return PyErr_NoMemory();
+    Py_RETURN_NONE;
+}
+
 static PyObject *knn(PyObject *self, PyObject *args)
 {
     Py_buffer qb, rb, ib, kb;
@@ -614,9 +630,7 @@ static PyObject *knn(PyObject *self, PyObject *args)
         PyErr_SetString(PyExc_ValueError, "knn: buffer sizes do not match (b, n, 3), (b, m, 3), "
                                           "(b, n, k)");
     } else {
-        if (threads < 1) threads = 1;
-        if (threads > b) threads = (int)(b > 0 ? b : 1);
-        if (threads > 64) threads = 64;
+        threads = clamp_threads(threads, b);
         Job jobs[64];
         int failed = 0;
         Py_BEGIN_ALLOW_THREADS
@@ -636,12 +650,7 @@ static PyObject *knn(PyObject *self, PyObject *args)
         run_threads(run_job, jobs, sizeof(Job), threads);
         for (int t = 0; t < threads; t++) failed |= jobs[t].failed;
         Py_END_ALLOW_THREADS
-        if (failed) {
-            PyErr_NoMemory();
-        } else {
-            Py_INCREF(Py_None);
-            ret = Py_None;
-        }
+        ret = none_or_nomem(failed);
     }
     PyBuffer_Release(&qb);
     PyBuffer_Release(&rb);
@@ -1224,12 +1233,7 @@ static PyObject *nn_sq(PyObject *self, PyObject *args)
         failed = nn1_run((const double *)qb.buf, n, (const double *)rb.buf, m,
                          (double *)ob.buf);
         Py_END_ALLOW_THREADS
-        if (failed) {
-            PyErr_NoMemory();
-        } else {
-            Py_INCREF(Py_None);
-            ret = Py_None;
-        }
+        ret = none_or_nomem(failed);
     }
     PyBuffer_Release(&qb);
     PyBuffer_Release(&rb);
@@ -1259,12 +1263,7 @@ static PyObject *chamfer(PyObject *self, PyObject *args)
         failed = chamfer_run((const double *)ab.buf, n, (const double *)bb.buf, m, threads,
                              (double *)xb.buf, (double *)yb.buf);
         Py_END_ALLOW_THREADS
-        if (failed) {
-            PyErr_NoMemory();
-        } else {
-            Py_INCREF(Py_None);
-            ret = Py_None;
-        }
+        ret = none_or_nomem(failed);
     }
     PyBuffer_Release(&ab);
     PyBuffer_Release(&bb);
@@ -1568,9 +1567,7 @@ static PyObject *icp(PyObject *self, PyObject *args)
         PyErr_SetString(PyExc_ValueError, "icp: buffer sizes do not match (b, n, 3), (b,), "
                                           "(b, m, 3), (b, 3, 3), (b, 3), (b,)");
     } else {
-        if (threads < 1) threads = 1;
-        if (threads > b) threads = (int)(b > 0 ? b : 1);
-        if (threads > 64) threads = 64;
+        threads = clamp_threads(threads, b);
         IcpJob jobs[64];
         int failed = 0;
         Py_BEGIN_ALLOW_THREADS
@@ -1590,12 +1587,7 @@ static PyObject *icp(PyObject *self, PyObject *args)
         run_threads(run_icp, jobs, sizeof(IcpJob), threads);
         for (int t = 0; t < threads; t++) failed |= jobs[t].failed;
         Py_END_ALLOW_THREADS
-        if (failed) {
-            PyErr_NoMemory();
-        } else {
-            Py_INCREF(Py_None);
-            ret = Py_None;
-        }
+        ret = none_or_nomem(failed);
     }
     PyBuffer_Release(&sb);
     PyBuffer_Release(&vb);
