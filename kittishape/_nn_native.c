@@ -933,12 +933,10 @@ static void bvh_free(Bvh *t)
     free(t->box);
 }
 
-/* the gap between two boxes, summed as a key: at most the key of any point of one to any
- * point of the other (per axis a.lo - b.hi <= r - q for r >= a.lo, q <= b.hi) */
-NN1_INLINE double box_box_gap(const Box *a, const Box *b)
+/* a gap summed as a key, from the two one-sided differences per axis (d: below the interval,
+ * e: above it; the larger, if positive, is the axis' gap), in the keys' order of operations */
+NN1_INLINE double gap_key(double dx, double dy, double dz, double ex, double ey, double ez)
 {
-    double dx = a->lo[0] - b->hi[0], dy = a->lo[1] - b->hi[1], dz = a->lo[2] - b->hi[2];
-    const double ex = b->lo[0] - a->hi[0], ey = b->lo[1] - a->hi[1], ez = b->lo[2] - a->hi[2];
     dx = dx > ex ? dx : ex;
     dy = dy > ey ? dy : ey;
     dz = dz > ez ? dz : ez;
@@ -947,6 +945,14 @@ NN1_INLINE double box_box_gap(const Box *a, const Box *b)
     dz = dz > 0 ? dz : 0;
     const double v = dx * dx + dy * dy;
     return v + dz * dz;
+}
+
+/* the gap between two boxes, summed as a key: at most the key of any point of one to any
+ * point of the other (per axis a.lo - b.hi <= r - q for r >= a.lo, q <= b.hi) */
+NN1_INLINE double box_box_gap(const Box *a, const Box *b)
+{
+    return gap_key(a->lo[0] - b->hi[0], a->lo[1] - b->hi[1], a->lo[2] - b->hi[2],
+                   b->lo[0] - a->hi[0], b->lo[1] - a->hi[1], b->lo[2] - a->hi[2]);
 }
 
 /* best[i] = min(best[i], the keys of query i (qx, qy, qz)[i] to the points j0 <= j < j1 of xs,
@@ -976,18 +982,8 @@ NN1_INLINE int group_near(const Box *bx, const double *NN1_RESTRICT qx,
     const double l0 = bx->lo[0], l1 = bx->lo[1], l2 = bx->lo[2];
     const double h0 = bx->hi[0], h1 = bx->hi[1], h2 = bx->hi[2];
     double g[GROUP];
-    for (int i = 0; i < GROUP; i++) {
-        double dx = l0 - qx[i], dy = l1 - qy[i], dz = l2 - qz[i];
-        const double ex = qx[i] - h0, ey = qy[i] - h1, ez = qz[i] - h2;
-        dx = dx > ex ? dx : ex;
-        dy = dy > ey ? dy : ey;
-        dz = dz > ez ? dz : ez;
-        dx = dx > 0 ? dx : 0;
-        dy = dy > 0 ? dy : 0;
-        dz = dz > 0 ? dz : 0;
-        const double v = dx * dx + dy * dy;
-        g[i] = v + dz * dz;
-    }
+    for (int i = 0; i < GROUP; i++)
+        g[i] = gap_key(l0 - qx[i], l1 - qy[i], l2 - qz[i], qx[i] - h0, qy[i] - h1, qz[i] - h2);
     int any = 0;
     for (int i = 0; i < GROUP; i++) any |= g[i] < best[i];
     return any;
