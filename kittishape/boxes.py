@@ -97,6 +97,19 @@ def matrix_to_rotvec(r: np.ndarray) -> np.ndarray:
     return w / (2.0 * math.sin(angle)) * angle
 
 
+_EYE = np.eye(3)
+
+
+def undo_alignment(points: np.ndarray, rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
+    """(M, 3) canonical points → the frame the alignment ``canonical = R · p + t`` started
+    from: Rᵀ(p − t), float64 (a new array). The identity (a method that does not align) is
+    returned as it is, the same numbers without the arithmetic."""
+    p = np.asarray(points, np.float64)
+    if not np.any(trans) and np.array_equal(rot, _EYE):
+        return p.copy() if p is points else p
+    return (p - trans) @ rot
+
+
 def rotvec_to_matrix(v: np.ndarray) -> np.ndarray:
     """(3,) axis · angle → (3, 3) rotation, Rodrigues."""
     angle = float(np.linalg.norm(v))

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from kittishape.boxes import rotvec_to_matrix
+from kittishape.boxes import rotvec_to_matrix, undo_alignment
 from kittishape.errors import UserError
 from kittishape.formats.ply import read_ply
 from kittishape.nn_np import nn_sq_np
@@ -69,11 +69,8 @@ def to_tracker_frame(points: np.ndarray, rotvec: np.ndarray, t: np.ndarray) -> n
         rotvec: (3,) the alignment's rotation vector (``align_r*`` in ``frames.csv``).
         t: (3,) its translation (``align_t*``).
     """
-    rv = np.nan_to_num(np.asarray(rotvec, float))
-    tt = np.nan_to_num(np.asarray(t, float))
-    if not rv.any() and not tt.any():  # a method that does not align: the same numbers
-        return np.array(points, np.float64)
-    return (np.asarray(points, np.float64) - tt) @ rotvec_to_matrix(rv)
+    return undo_alignment(points, rotvec_to_matrix(np.nan_to_num(np.asarray(rotvec, float))),
+                          np.nan_to_num(np.asarray(t, float)))
 
 
 def alignment_of(row) -> tuple[np.ndarray, np.ndarray]:

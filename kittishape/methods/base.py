@@ -13,9 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from kittishape.boxes import undo_alignment
 from kittishape.frames import NormalisedFrame
-
-_EYE = np.eye(3)
 
 
 @dataclass
@@ -34,9 +33,7 @@ class Completion:
 
     def to_tracker_frame(self) -> np.ndarray:
         """(M, 3) the output in the tracker box's normalised frame: R⁻¹ (points − t)."""
-        if not np.any(self.translation) and np.array_equal(self.rotation, _EYE):
-            return self.points.astype(np.float64)  # no alignment: the same numbers
-        return (self.points.astype(np.float64) - self.translation) @ self.rotation
+        return undo_alignment(self.points, self.rotation, self.translation)
 
 
 class CompletionMethod(ABC):
