@@ -24,6 +24,9 @@
  * nn_sq(...) and chamfer(...): the nearest key alone (k = 1, no index), on a tree of boxes
  *   instead of the grid; see their section below.
  *
+ * near_xy(scan, n, stride, centres, reach2, b, counts) -> bytes: the crop's pre-filter for all
+ *   of a scan's boxes in one pass (kittishape.frames.crop_boxes); see its section below.
+ *
  * icp(src, n_valid, tgt, b, n, m, rot, trans, upright, iterations, tol, threads):
  *   refine_pose's ICP loop for a batch (kittishape.registration.refine_poses; see the section
  *   below). src (b, n, 3) and tgt (b, m, 3) float64, of src only the first n_valid[c] rows
@@ -1594,6 +1597,210 @@ static PyObject *icp(PyObject *self, PyObject *args)
     return ret;
 }
 
+/* ---- near_xy: for each of a scan's b boxes, the rows whose xy lie within the box's reach of
+ * its centre, by crop_box's test exactly: dx = (double)x - cx, dy likewise, and
+ * dx * dx + dy * dy <= reach2 (NumPy's float32 - float64 and its two-term sum; no FMA), rows
+ * ascending. The scan is passed over once: boxes are bucketed on a coarse xy grid over their
+ * bounding squares, so a row is tested against the boxes of its cell only (a square is widened
+ * far beyond the rounding of the test and the cells by one, so the grid only prunes). A box
+ * whose square is not finite (reach2 inf, say) is tested against every row.
+ *
+ * scan (n, stride) float32 C-contiguous, x and y its first two columns; centres (b, 2) and
+ * reach2 (b,) float64; counts (b,) int64 written. Returns the rows, int64, box after box. The
+ * GIL is released while it runs. */
+#define NEAR_CELLS 4096 /* the grid's cells at most */
+
+typedef struct {
+    int64_t *v;
+    int64_t n, cap;
+} Vec;
+
+static int vec_push(Vec *a, int64_t x)
+{
+    if (a->n == a->cap) {
+        int64_t cap = a->cap ? 2 * a->cap : 1024;
+        int64_t *v = realloc(a->v, (size_t)cap * sizeof *v);
+        if (!v) return -1;
+        a->v = v;
+        a->cap = cap;
+    }
+    a->v[a->n++] = x;
+    return 0;
+}
+
+static inline int near_test(const float *p, const double *c, double r2)
+{
+    double dx = (double)p[0] - c[0], dy = (double)p[1] - c[1];
+    return dx * dx + dy * dy <= r2;
+}
+
+/* hits as (box, row) pairs in row order, then counted out box by box (stable: rows stay
+ * ascending); returns the rows in *out (malloc'd), or -1 without memory */
+static int near_run(const float *scan, int64_t n, int64_t stride, const double *cen,
+                    const double *r2, int64_t b, int64_t *counts, int64_t **out, int64_t *total)
+{
+    int failed = 0;
+    double lo[2] = {INFINITY, INFINITY}, hi[2] = {-INFINITY, -INFINITY};
+    unsigned char *brute = calloc((size_t)(b > 0 ? b : 1), 1);
+    double *sq = malloc((size_t)(b > 0 ? b : 1) * 4 * sizeof *sq); /* x0, x1, y0, y1 */
+    Vec hit_box = {0}, hit_row = {0};
+    int64_t *start = NULL, *list = NULL;
+    if (!brute || !sq) goto fail;
+    int64_t n_grid = 0;
+    for (int64_t c = 0; c < b; c++) {
+        double r = sqrt(r2[c]);
+        double slack = 1e-9 * (fabs(cen[2 * c]) + fabs(cen[2 * c + 1]) + r) + 1e-9;
+        r += slack;
+        sq[4 * c] = cen[2 * c] - r;
+        sq[4 * c + 1] = cen[2 * c] + r;
+        sq[4 * c + 2] = cen[2 * c + 1] - r;
+        sq[4 * c + 3] = cen[2 * c + 1] + r;
+        if (r2[c] < 0) continue; /* nothing passes (and NaN fails below too) */
+        int finite = 1;
+        for (int a = 0; a < 4; a++) finite &= isfinite(sq[4 * c + a]) != 0;
+        if (!finite) {
+            brute[c] = !isnan(r2[c]) && !isnan(cen[2 * c]) && !isnan(cen[2 * c + 1]);
+            continue;
+        }
+        n_grid++;
+        lo[0] = fmin(lo[0], sq[4 * c]);
+        hi[0] = fmax(hi[0], sq[4 * c + 1]);
+        lo[1] = fmin(lo[1], sq[4 * c + 2]);
+        hi[1] = fmax(hi[1], sq[4 * c + 3]);
+    }
+    int64_t dim[2] = {1, 1};
+    double cell = 1.0;
+    if (n_grid) {
+        double ex = hi[0] - lo[0], ey = hi[1] - lo[1];
+        cell = fmax(2.0, sqrt(ex * ey / NEAR_CELLS));
+        for (;;) {
+            dim[0] = (int64_t)(ex / cell) + 1;
+            dim[1] = (int64_t)(ey / cell) + 1;
+            if (dim[0] * dim[1] <= NEAR_CELLS) break;
+            cell *= 2;
+        }
+        /* boxes by cell (CSR): each box in the cells its square touches, one more either side */
+        start = calloc((size_t)(dim[0] * dim[1] + 1), sizeof *start);
+        if (!start) goto fail;
+        for (int pass = 0; pass < 2; pass++) {
+            for (int64_t c = 0; c < b; c++) {
+                if (brute[c] || r2[c] < 0 || !isfinite(sq[4 * c]) || !isfinite(sq[4 * c + 1]) ||
+                    !isfinite(sq[4 * c + 2]) || !isfinite(sq[4 * c + 3]))
+                    continue;
+                int64_t i0 = (int64_t)((sq[4 * c] - lo[0]) / cell) - 1;
+                int64_t i1 = (int64_t)((sq[4 * c + 1] - lo[0]) / cell) + 1;
+                int64_t j0 = (int64_t)((sq[4 * c + 2] - lo[1]) / cell) - 1;
+                int64_t j1 = (int64_t)((sq[4 * c + 3] - lo[1]) / cell) + 1;
+                if (i0 < 0) i0 = 0;
+                if (j0 < 0) j0 = 0;
+                if (i1 > dim[0] - 1) i1 = dim[0] - 1;
+                if (j1 > dim[1] - 1) j1 = dim[1] - 1;
+                for (int64_t i = i0; i <= i1; i++)
+                    for (int64_t j = j0; j <= j1; j++) {
+                        int64_t k = i * dim[1] + j;
+                        if (pass == 0) start[k + 1]++;
+                        else list[start[k]++] = c;
+                    }
+            }
+            if (pass == 0) {
+                for (int64_t k = 0; k < dim[0] * dim[1]; k++) start[k + 1] += start[k];
+                list = malloc((size_t)(start[dim[0] * dim[1]] + 1) * sizeof *list);
+                if (!list) goto fail;
+            } else { /* the fill moved each start to the next cell's: back by one cell */
+                for (int64_t k = dim[0] * dim[1]; k > 0; k--) start[k] = start[k - 1];
+                start[0] = 0;
+            }
+        }
+    }
+    int any_brute = 0;
+    for (int64_t c = 0; c < b; c++) any_brute |= brute[c];
+    double inv = 1.0 / cell;
+    for (int64_t i = 0; i < n; i++) {
+        const float *p = scan + i * stride;
+        if (any_brute)
+            for (int64_t c = 0; c < b; c++)
+                if (brute[c] && near_test(p, cen + 2 * c, r2[c]))
+                    if (vec_push(&hit_box, c) || vec_push(&hit_row, i)) goto fail;
+        if (!n_grid) continue;
+        double x = p[0], y = p[1];
+        if (!(x >= lo[0] && x <= hi[0] && y >= lo[1] && y <= hi[1])) continue;
+        int64_t gi = (int64_t)((x - lo[0]) * inv), gj = (int64_t)((y - lo[1]) * inv);
+        if (gi > dim[0] - 1) gi = dim[0] - 1;
+        if (gj > dim[1] - 1) gj = dim[1] - 1;
+        int64_t k = gi * dim[1] + gj;
+        for (int64_t s = start[k]; s < start[k + 1]; s++) {
+            int64_t c = list[s];
+            if (near_test(p, cen + 2 * c, r2[c]))
+                if (vec_push(&hit_box, c) || vec_push(&hit_row, i)) goto fail;
+        }
+    }
+    /* counting sort by box; a row tested twice (brute and grid) cannot happen: a box is one */
+    for (int64_t c = 0; c < b; c++) counts[c] = 0;
+    for (int64_t h = 0; h < hit_box.n; h++) counts[hit_box.v[h]]++;
+    *total = hit_box.n;
+    *out = malloc((size_t)(hit_box.n > 0 ? hit_box.n : 1) * sizeof **out);
+    if (!*out) goto fail;
+    {
+        int64_t *pos = malloc((size_t)(b > 0 ? b : 1) * sizeof *pos);
+        if (!pos) {
+            free(*out);
+            *out = NULL;
+            goto fail;
+        }
+        int64_t acc = 0;
+        for (int64_t c = 0; c < b; c++) {
+            pos[c] = acc;
+            acc += counts[c];
+        }
+        for (int64_t h = 0; h < hit_box.n; h++) (*out)[pos[hit_box.v[h]]++] = hit_row.v[h];
+        free(pos);
+    }
+    goto done;
+fail:
+    failed = 1;
+done:
+    free(brute);
+    free(sq);
+    free(start);
+    free(list);
+    free(hit_box.v);
+    free(hit_row.v);
+    return failed ? -1 : 0;
+}
+
+static PyObject *near_xy(PyObject *self, PyObject *args)
+{
+    Py_buffer sb, cb, rb, kb;
+    Py_ssize_t n, stride, b;
+    if (!PyArg_ParseTuple(args, "y*nny*y*nw*", &sb, &n, &stride, &cb, &rb, &b, &kb))
+        return NULL;
+    PyObject *ret = NULL;
+    if (n < 0 || b < 0 || stride < 2) {
+        PyErr_SetString(PyExc_ValueError, "near_xy: bad sizes (need n, b >= 0, stride >= 2)");
+    } else if (sb.len != (Py_ssize_t)(n * stride * sizeof(float)) ||
+               cb.len != (Py_ssize_t)(b * 2 * sizeof(double)) ||
+               rb.len != (Py_ssize_t)(b * sizeof(double)) ||
+               kb.len != (Py_ssize_t)(b * sizeof(int64_t))) {
+        PyErr_SetString(PyExc_ValueError, "near_xy: buffer sizes do not match (n, stride) f32, "
+                                          "(b, 2), (b,)");
+    } else {
+        int failed;
+        int64_t *rows = NULL, total = 0;
+        Py_BEGIN_ALLOW_THREADS
+        failed = near_run((const float *)sb.buf, n, stride, (const double *)cb.buf,
+                          (const double *)rb.buf, b, (int64_t *)kb.buf, &rows, &total);
+        Py_END_ALLOW_THREADS
+        if (failed) PyErr_NoMemory();
+        else ret = PyBytes_FromStringAndSize((const char *)rows, (Py_ssize_t)(total * 8));
+        free(rows);
+    }
+    PyBuffer_Release(&sb);
+    PyBuffer_Release(&cb);
+    PyBuffer_Release(&rb);
+    PyBuffer_Release(&kb);
+    return ret;
+}
+
 static PyMethodDef methods[] = {
     {"knn", knn, METH_VARARGS,
      "knn(q (b, n, 3) f64, r (b, m, 3) f64, b, n, m, k, bound2, ball, threads, "
@@ -1608,6 +1815,9 @@ static PyMethodDef methods[] = {
      "icp(src (b, n, 3) f64, n_valid (b,) i64, tgt (b, m, 3) f64, b, n, m, rot (b, 3, 3) f64 "
      "in/out, trans (b, 3) f64 in/out, upright (b,) i64, iterations, tol, threads): "
      "point-to-point ICP, refine_pose's loop (keep = 1)"},
+    {"near_xy", near_xy, METH_VARARGS,
+     "near_xy(scan (n, stride) f32, n, stride, centres (b, 2) f64, reach2 (b,) f64, b, "
+     "counts (b,) i64 out) -> bytes: int64 rows within each box's reach in xy, box by box"},
     {NULL, NULL, 0, NULL},
 };
 

@@ -15,6 +15,7 @@ import numpy as np
 
 from kittishape.boxes import box_diagonal, object_to_velo, points_in_box, transform
 from kittishape.formats.kitti import Calib, TrackRow
+from kittishape.nn_np import native_within_xy, within_xy
 
 
 @dataclass(frozen=True)
@@ -142,7 +143,7 @@ def crop_box(scan_xyz: np.ndarray, row: TrackRow, calib: Calib, cfg: CropConfig,
     """Points of a scan inside one box, in the metric object frame.
 
     Args:
-        scan_xyz: (N, 3) velodyne points, metres.
+        scan_xyz: (N, 3) velodyne points, metres (more columns are ignored).
         index: the scan's :class:`ScanIndex` (same result, faster for many boxes per scan).
 
     Returns:
@@ -155,16 +156,40 @@ def crop_box(scan_xyz: np.ndarray, row: TrackRow, calib: Calib, cfg: CropConfig,
     reach = diag / 2 + cfg.margin
     if index is None:
         d = scan_xyz[:, :2] - o2v[:2, 3]
-        near = scan_xyz[(d * d).sum(axis=1) <= reach * reach]
+        near = scan_xyz[(d * d).sum(axis=1) <= reach * reach, :3]
     else:  # the same test on the candidates only; the few that pass back in scan order
         cand = index.candidates(o2v[0, 3], o2v[1, 3], reach, ordered=False)
         d = scan_xyz[cand, :2] - o2v[:2, 3]
-        near = scan_xyz[np.sort(cand[(d * d).sum(axis=1) <= reach * reach])]
+        near = scan_xyz[np.sort(cand[(d * d).sum(axis=1) <= reach * reach]), :3]
+    return _in_box(near, row, o2v, cfg), o2v, diag
+
+
+def crop_boxes(scan_xyz: np.ndarray, rows: list[TrackRow], calib: Calib, cfg: CropConfig
+               ) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """:func:`crop_box` for each of one scan's boxes, the same results: the pre-filter for all
+    of them in one pass over a float32 scan (native kernel, :func:`within_xy`), else through a
+    :class:`ScanIndex` (several boxes) or the whole scan (one)."""
+    if not rows:
+        return []
+    o2vs = [object_to_velo(r, calib) for r in rows]
+    diags = [box_diagonal(r) for r in rows]
+    if not (native_within_xy() and scan_xyz.dtype == np.float32):
+        index = ScanIndex(scan_xyz) if len(rows) > 1 else None
+        return [crop_box(scan_xyz, r, calib, cfg, index) for r in rows]
+    reach2 = [(d / 2 + cfg.margin) * (d / 2 + cfg.margin) for d in diags]
+    near = within_xy(scan_xyz, [o2v[:2, 3] for o2v in o2vs], reach2)
+    return [(_in_box(scan_xyz[idx, :3], r, o2v, cfg), o2v, d)
+            for idx, r, o2v, d in zip(near, rows, o2vs, diags)]
+
+
+def _in_box(near: np.ndarray, row: TrackRow, o2v: np.ndarray, cfg: CropConfig) -> np.ndarray:
+    """(k, 3) velodyne points near a box → those inside it (enlarged by the margin, above the
+    ground cut), (k', 3) float64 in the metric object frame, in the order given."""
     obj = transform(near.astype(np.float64), np.linalg.inv(o2v))
     keep = points_in_box(obj, row.l, row.w, row.h, cfg.margin)
     if cfg.ground > 0:
         keep &= obj[:, 2] >= -row.h / 2 + cfg.ground
-    return obj[keep], o2v, diag
+    return obj[keep]
 
 
 def normalise_frame(scan_xyz: np.ndarray, row: TrackRow, calib: Calib, cfg: CropConfig,
@@ -172,7 +197,13 @@ def normalise_frame(scan_xyz: np.ndarray, row: TrackRow, calib: Calib, cfg: Crop
                     ) -> NormalisedFrame:
     """Crop one box from a scan and normalise it (see module docstring); ``index``: the scan's
     :class:`ScanIndex` (same result)."""
-    obj, o2v, diag = crop_box(scan_xyz, row, calib, cfg, index)
+    return normalise_crop(crop_box(scan_xyz, row, calib, cfg, index), row, cfg, tracklet, rng)
+
+
+def normalise_crop(crop: tuple[np.ndarray, np.ndarray, float], row: TrackRow, cfg: CropConfig,
+                   tracklet: str, rng: np.random.Generator) -> NormalisedFrame:
+    """A box's crop (what :func:`crop_box` returns) → its :class:`NormalisedFrame`."""
+    obj, o2v, diag = crop
     observed = (obj / diag).astype(np.float32)
     if len(observed) >= max(cfg.min_points, 1):
         pts = resample(observed, cfg.n_points, rng)

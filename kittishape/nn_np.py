@@ -130,6 +130,40 @@ def chamfer_np(a: np.ndarray, b: np.ndarray, workers: int = 1) -> float:
     return float(ab.mean()) + float(ba.mean())
 
 
+def native_within_xy() -> bool:
+    """Whether :func:`within_xy` has its native kernel (a stale build may lack it)."""
+    return _NATIVE and hasattr(_nn_native, "near_xy")
+
+
+def within_xy(points: np.ndarray, centres: np.ndarray, reach2: np.ndarray) -> list[np.ndarray]:
+    """For each of B circles, the rows of ``points`` whose xy lie within it, by the test
+    ``(x − cx)² + (y − cy)² ≤ reach2`` in float64 (NumPy's arithmetic, no FMA), rows ascending.
+
+    Args:
+        points: (N, C ≥ 2) float32; another dtype takes the NumPy path, in its own precision.
+        centres: (B, 2) xy; reach2: (B,) squared radii (NaN or negative: nothing inside).
+
+    Returns:
+        B int64 arrays of row indices. The native kernel passes over the points once for all
+        circles; the fallback tests every point against every circle.
+    """
+    centres = np.ascontiguousarray(centres, np.float64).reshape(-1, 2)
+    reach2 = np.ascontiguousarray(reach2, np.float64).reshape(-1)
+    pts = np.asarray(points)
+    if (native_within_xy() and pts.dtype == np.float32
+            and pts.ndim == 2 and pts.shape[1] >= 2):
+        pts = np.ascontiguousarray(pts)
+        counts = np.empty(len(centres), np.int64)
+        rows = np.frombuffer(_nn_native.near_xy(pts, len(pts), pts.shape[1], centres, reach2,
+                                                len(centres), counts), np.int64)
+        return np.split(rows, np.cumsum(counts)[:-1]) if len(centres) else []
+    out = []
+    for c, r2 in zip(centres, reach2):
+        d = pts[:, :2] - c
+        out.append(np.flatnonzero((d * d).sum(axis=1) <= r2))
+    return out
+
+
 def _keys_np(q: np.ndarray, r: np.ndarray) -> np.ndarray:
     """q (..., 3), r (..., 3) float64, broadcast → d² of the tie rule (same arithmetic as torch)."""
     d = r - q

@@ -57,7 +57,7 @@ from kittishape.fidelity import StreamFidelity
 from kittishape.formats.atomic import atomic_write_text, remove_stale_temps
 from kittishape.formats.kitti import TrackRow, format_track_line, read_text
 from kittishape.formats.ply import write_ply
-from kittishape.frames import CropConfig, NormalisedFrame, ScanIndex, normalise_frame
+from kittishape.frames import CropConfig, NormalisedFrame, crop_boxes, normalise_crop
 from kittishape.methods import Completion, CompletionMethod, make_method
 from kittishape.nn_np import chamfer_np
 from kittishape.tracklets import Tracklet, build_tracklets
@@ -542,7 +542,7 @@ class CompletionPipeline:
         cfg = self.cfg
         t = time.perf_counter()
         try:
-            scan = self.seq.scan(frame)[:, :3]
+            scan = self.seq.scan(frame)  # (N, 4): the crops read x, y, z
         except BadScanError as e:
             if not write:
                 return [], 0  # recorded (and warned about) in the last pass
@@ -556,10 +556,10 @@ class CompletionPipeline:
         self.timings["read_s"] += time.perf_counter() - t
         t = time.perf_counter()
         ready: list[tuple[Tracklet, NormalisedFrame]] = []
-        index = ScanIndex(scan) if len(items) > 1 else None  # the same crops, found faster
-        for tl, row in items:
+        crops = crop_boxes(scan, [row for _, row in items], self.seq.calib, cfg.crop)
+        for (tl, row), crop in zip(items, crops):
             rng = np.random.default_rng(_seed_of(cfg.seed, self.seq.seq, tl.key, frame))
-            nf = normalise_frame(scan, row, self.seq.calib, cfg.crop, tl.key, rng, index)
+            nf = normalise_crop(crop, row, cfg.crop, tl.key, rng)
             if len(nf.points):
                 ready.append((tl, nf))
             elif write:

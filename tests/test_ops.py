@@ -429,6 +429,66 @@ def test_nn_sq_kernel_arguments():
         chamfer_np(x, np.full((100, 3), np.inf))
 
 
+def brute_within_xy(points: np.ndarray, centres: np.ndarray, reach2: np.ndarray) -> list:
+    """Row by row, circle by circle: the crop's pre-filter as crop_box writes it."""
+    out = []
+    for c, r2 in zip(centres, reach2):
+        rows = []
+        for i, p in enumerate(points):
+            dx, dy = float(p[0]) - float(c[0]), float(p[1]) - float(c[1])
+            if dx * dx + dy * dy <= r2:
+                rows.append(i)
+        out.append(np.array(rows, np.int64))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_within_xy_equals_brute_force(seed):
+    """The crop's one-pass pre-filter (native kernel and NumPy fallback) against a loop over
+    rows and circles: duplicates, points on the circle, NaN and inf points, NaN / negative /
+    -0 / infinite radii, NaN centres, far outliers, no circles, no points."""
+    rng = np.random.default_rng(seed)
+    n, b = (0, 3) if seed == 0 else (int(rng.integers(50, 700)), int(rng.integers(1, 25)))
+    pts = (rng.normal(size=(n, 4)) * rng.uniform(2, 30)).astype(np.float32)
+    centres = rng.normal(size=(b, 2)) * 15
+    reach2 = rng.uniform(0, 6, b) ** 2
+    if n:
+        pts[rng.integers(0, n, 20)] = pts[0]  # copies
+        centres[0], pts[1, :2] = (1.5, -2.25), (3.5, -2.25)  # exactly on the circle
+        reach2[0] = 4.0
+        pts[2, 0], pts[3, 1], pts[4, :2] = np.nan, np.inf, (9e6, -9e6)
+        centres[min(1, b - 1)] = pts[5, :2]
+    if b > 4:
+        reach2[2], reach2[3], reach2[4] = np.nan, -1.0, -0.0
+        centres[b - 1, 0] = np.nan
+        reach2[1] = np.inf
+    for native in (True, False):
+        if native and not nn_np.native_within_xy():
+            continue
+        saved, nn_np._NATIVE = nn_np._NATIVE, native
+        try:
+            got = nn_np.within_xy(pts, centres, reach2)
+        finally:
+            nn_np._NATIVE = saved
+        want = brute_within_xy(pts, centres, reach2)
+        assert len(got) == b and all(np.array_equal(g, w) for g, w in zip(got, want))
+    if n and b > 4:
+        assert len(got[1]) == n - 1 and 1 in got[0] and len(got[2]) == len(got[3]) == 0
+    assert nn_np.within_xy(pts, np.zeros((0, 2)), np.zeros(0)) == []
+
+
+def test_within_xy_kernel_arguments():
+    if not nn_np.native_within_xy():
+        pytest.skip("the neighbour kernel is not built")
+    pts = np.zeros((4, 3), np.float32)
+    with pytest.raises(ValueError, match="buffer sizes"):
+        nn_np._nn_native.near_xy(pts, 5, 3, np.zeros((1, 2)), np.ones(1), 1,
+                                 np.empty(1, np.int64))
+    with pytest.raises(ValueError, match="stride"):
+        nn_np._nn_native.near_xy(pts, 4, 1, np.zeros((1, 2)), np.ones(1), 1,
+                                 np.empty(1, np.int64))
+
+
 # ---------------------------------------------------------------- FPS
 
 

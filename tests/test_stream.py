@@ -13,11 +13,12 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 
+import kittishape.nn_np as nn_np
 from cli.main import cli
 from kittishape.consistency import consistency_table
 from kittishape.fidelity import fidelity_table
 from kittishape.formats.kitti import TrackRow
-from kittishape.frames import CropConfig, ScanIndex, crop_box, normalise_frame
+from kittishape.frames import CropConfig, ScanIndex, crop_box, crop_boxes, normalise_frame
 from kittishape.pipeline import CompletionPipeline
 from tests.conftest import make_sequence
 
@@ -125,3 +126,30 @@ def test_scan_index_crops_the_same_points():
     assert sum(len(crop_box(scan, TrackRow(0, 0, "Car", 3.0, 3.2, 4.5, float(x), 1.0, float(z),
                                            0.0), calib, cfg, index)[0]) > 0
                for x, z in spots) > 10
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_crop_boxes_equal_crop_box(native, monkeypatch):
+    """A frame's boxes cropped together (the one-pass pre-filter, or its fallback) give each
+    box's crop_box, bit for bit: a (N, 4) scan, overlapping boxes, boxes off the scan, one box."""
+    from kittishape.formats.kitti import Calib
+
+    if native and not nn_np.native_within_xy():
+        pytest.skip("the neighbour kernel is not built")
+    monkeypatch.setattr(nn_np, "_NATIVE", native)
+    rng = np.random.default_rng(1)
+    scan = np.concatenate([rng.uniform(-30, 30, (30000, 4)), rng.normal(0, 4, (6000, 4))]
+                          ).astype(np.float32)
+    calib = Calib(P2=np.eye(4)[:3], R_rect=np.eye(4), Tr_velo_cam=np.eye(4),
+                  Tr_imu_velo=np.eye(4))
+    cfg = CropConfig()
+    rows = [TrackRow(0, i, "Car", 1.6, 1.8, 4.2, float(x), float(rng.uniform(0.5, 1.5)),
+                     float(z), float(rng.uniform(-3, 3)))
+            for i, (x, z) in enumerate([(0, 0), (1.0, 0.5), (50, 50), *rng.normal(0, 6, (20, 2))])]
+    for some in (rows, rows[:1], []):
+        got = crop_boxes(scan, some, calib, cfg)
+        want = [crop_box(scan[:, :3], r, calib, cfg) for r in some]
+        assert len(got) == len(want)
+        for (g, go, gd), (w, wo, wd) in zip(got, want):
+            assert np.array_equal(g, w) and np.array_equal(go, wo) and gd == wd
+    assert sum(len(c[0]) > 20 for c in crop_boxes(scan, rows, calib, cfg)) > 10
