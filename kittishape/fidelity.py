@@ -25,6 +25,8 @@ keys; the values of :func:`kittishape.ops.knn.nn_sq_dist` without a torch import
 
 from __future__ import annotations
 
+import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -61,16 +63,27 @@ def obs_name(ply: str) -> str:
     return ply[: -len(".ply")] + "_obs.ply" if ply.endswith(".ply") else ply + "_obs.ply"
 
 
-def to_tracker_frame(points: np.ndarray, rotvec: np.ndarray, t: np.ndarray) -> np.ndarray:
+def to_tracker_frame(points: np.ndarray, rotvec, t) -> np.ndarray:
     """Canonical output → the tracker box's normalised frame: R⁻¹(p − t), float64.
 
     Args:
         points: (M, 3) canonical normalised frame.
         rotvec: (3,) the alignment's rotation vector (``align_r*`` in ``frames.csv``).
-        t: (3,) its translation (``align_t*``).
+        t: (3,) its translation (``align_t*``). NaN counts as 0 (no alignment), ±inf as the
+            largest float (NumPy's ``nan_to_num``).
     """
-    return undo_alignment(points, rotvec_to_matrix(np.nan_to_num(np.asarray(rotvec, float))),
-                          np.nan_to_num(np.asarray(t, float)))
+    rv, tt = [_num(x) for x in rotvec], [_num(x) for x in t]
+    if not (any(rv) or any(tt)):  # a method that does not align: the identity, as below
+        return np.array(points, np.float64)
+    return undo_alignment(points, rotvec_to_matrix(np.array(rv)), np.array(tt))
+
+
+def _num(x) -> float:
+    """One value as ``np.nan_to_num`` maps it (NaN → 0, ±inf → ±the largest float)."""
+    x = float(x)
+    if math.isfinite(x):
+        return x
+    return 0.0 if math.isnan(x) else math.copysign(sys.float_info.max, x)
 
 
 def alignment_of(row) -> tuple[np.ndarray, np.ndarray]:
@@ -180,9 +193,9 @@ class StreamFidelity:
 
     def add(self, rec: dict, observed: np.ndarray, output: np.ndarray) -> None:
         f = int(rec["frame"])
-        rv = np.array([rec[f"align_r{a}"] for a in "xyz"], float)
-        t = np.array([rec[f"align_t{a}"] for a in "xyz"], float)
-        fid = fidelity(observed, to_tracker_frame(output, np.nan_to_num(rv), np.nan_to_num(t)))
+        rv = [rec[f"align_r{a}"] for a in "xyz"]
+        t = [rec[f"align_t{a}"] for a in "xyz"]
+        fid = fidelity(observed, to_tracker_frame(output, rv, t))
         rec[self.KEY] = {"fidelity_x1e4": fid, "future_frame": None,
                          "future_fidelity_x1e4": np.nan}
         past = self.recent.pop(f - FUTURE, None)

@@ -283,11 +283,13 @@ class CompletionPipeline:
         Three stages per frame, in order: read + crop (:meth:`_read_crop`), the method
         (:meth:`_complete`, this thread), writes + figures (:meth:`_write_frame`: PLYs, CD to
         truth, consistency pairs, fidelity, finished tracklets' ``track.json``). With
-        ``overlap`` (the default) the first and last run on two helper threads, one frame ahead
-        and behind the method: reading, cropping and writing are never what the method waits
-        for. Each stage still takes the frames in order on one thread, and every random draw is
-        seeded by (seed, sequence, tracklet, frame), so the outputs are the serial ones, byte
-        for byte.
+        ``overlap`` (the default) the figures run on helper threads, and for a method with
+        ``io_threads`` (one whose steps leave the GIL for long: the network) the first and last
+        stage too, one frame ahead and behind the method, so that reading, cropping and
+        writing are never what it waits for; beside a Python-bound method such threads would
+        only contend for the GIL (measured slower), so it does them itself. Each stage still
+        takes the frames in order on one thread, and every random draw is seeded by (seed,
+        sequence, tracklet, frame), so the outputs are the serial ones, byte for byte.
         """
         t0 = time.perf_counter()
         self.timings = defaultdict(float)
@@ -305,9 +307,10 @@ class CompletionPipeline:
         stats = StreamStats(tracklets=len(tracklets))
         frames_sorted = sorted(by_frame)
         n_fig = FIGURE_THREADS if self.overlap else 1
+        io = self.overlap and method.io_threads  # reading and writing on threads of their own
         pools = ([ThreadPoolExecutor(1, thread_name_prefix=f"kittishape-{n}")
-                  for n in ("read", "write", *(f"figures{i}" for i in range(n_fig)))]
-                 if self.overlap else [_Inline() for _ in range(2 + n_fig)])
+                  if self.overlap and (io or n.startswith("figures")) else _Inline()
+                  for n in ("read", "write", *(f"figures{i}" for i in range(n_fig)))])
         reader, writer, fig_pools = pools[0], pools[1], pools[2:]
         # a network's batches of one frame side by side, one torch thread each: no thread
         # barriers inside the ops (whose waits cost the most on a shared machine)

@@ -56,9 +56,15 @@ def _complete(root: Path, out: Path, method: str, weights: Path, *extra) -> dict
             if p.is_file() and p.name != "run.json"}
 
 
-@pytest.mark.parametrize("method", ["raw", "accumulate", "temporal"])
+@pytest.mark.parametrize("method,io_threads", [("raw", False), ("accumulate", False),
+                                               ("accumulate", True), ("temporal", True)])
 def test_overlapped_stream_equals_the_serial_one(stream_root, weights, tmp_path, method,
-                                                 monkeypatch):
+                                                 io_threads, monkeypatch):
+    """Helper threads for the figures, and (``io_threads``) for reading and writing too: the
+    serial run's files, byte for byte."""
+    from kittishape.methods.base import CompletionMethod
+
+    monkeypatch.setattr(CompletionMethod, "io_threads", io_threads)
     monkeypatch.setattr(CompletionPipeline, "OVERLAP", True)
     overlapped = _complete(stream_root, tmp_path / "a", method, weights)
     monkeypatch.setattr(CompletionPipeline, "OVERLAP", False)

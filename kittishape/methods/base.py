@@ -46,6 +46,11 @@ class CompletionMethod(ABC):
 
     name: str = "base"
     passes: int = 1
+    # whether the streaming pipeline reads, crops and writes on helper threads beside the
+    # method: worth it where a step spends long stretches outside the GIL (torch, the native
+    # registration); beside a Python-bound step those threads only contend for the GIL, so
+    # the method's own thread does that work between steps (the figures still run beside it)
+    io_threads: bool = False
 
     def next_pass(self, states: list[Any]) -> None:  # noqa: B027  (online methods: nothing)
         """Prepare the tracklets' states (each seen to its end) for another pass."""

@@ -45,6 +45,7 @@ class TemporalMethod(CompletionMethod):
     # step() may run on several threads at once for disjoint tracklets (the pipeline runs a
     # frame's batches side by side); its outputs do not depend on the torch thread count
     concurrent_steps = True
+    io_threads = True  # torch releases the GIL in its ops: reading and writing overlap them
 
     def __init__(self, net: TemporalCompletionNet, info: dict | None = None,
                  precision: str = "fp32", device: str = "cpu", refine: bool = True,
