@@ -241,7 +241,6 @@ def run_batch(base: PipelineConfig, seqs: list[int], opts: BatchOptions,
     from kittishape.lock import RunLock
 
     t0 = time.perf_counter()
-    _import_in_background("kittishape.consistency", "kittishape.fidelity")
     out = Path(base.out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} is a file, not a folder")
@@ -276,21 +275,6 @@ def run_batch(base: PipelineConfig, seqs: list[int], opts: BatchOptions,
                              loads)
         write_summary(result)
     return result
-
-
-def _import_in_background(*modules: str) -> None:
-    """Import what the tables at the end of a run need (pandas, ~0.4 s) on a helper thread
-    while the run starts and streams, rather than before or after it."""
-    import importlib
-
-    def load() -> None:
-        for m in modules:
-            try:
-                importlib.import_module(m)
-            except Exception:  # the import where it is used reports it
-                return
-
-    threading.Thread(target=load, name="kittishape-import", daemon=True).start()
 
 
 def _plan(base: PipelineConfig, seqs: list[int], opts: BatchOptions, method: CompletionMethod,

@@ -8,13 +8,16 @@ group the CD (×10⁴, normalised canonical frame) between outputs k and k+1 is 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from kittishape.errors import UserError
 from kittishape.formats.ply import read_ply
 from kittishape.nn_np import chamfer_np
+
+if TYPE_CHECKING:  # pandas is imported where a table is made (~0.25 s): the stream needs none
+    import pandas as pd
 
 GROUP = 5
 PAIRS = [f"{k}-{k + 1}" for k in range(1, GROUP)]
@@ -33,6 +36,8 @@ def consistency_table(seq_dir: Path, frames: pd.DataFrame | None = None,
             (:class:`StreamConsistency`) takes its rows from them instead of its PLYs (the same
             values: the same clouds, the same arithmetic).
     """
+    import pandas as pd
+
     seq_dir = Path(seq_dir)
     if frames is None:
         frames = read_frames(seq_dir)
@@ -102,6 +107,8 @@ FRAME_NEEDS = ("track_id", "tracklet", "frame", "status", "ply")
 def read_frames(seq_dir: Path) -> pd.DataFrame:
     """``SSSS/frames.csv``, checked: readable, the needed columns, whole rows, and as many rows
     as the tracklets' ``track.json`` files hold (a truncated table is an error, not 0 pairs)."""
+    import pandas as pd
+
     p = Path(seq_dir) / "frames.csv"
     if not p.is_file():
         raise UserError(f"{seq_dir}: no frames.csv (not a finished kittishape run)")
@@ -162,6 +169,8 @@ def _read_output(path: Path) -> np.ndarray:
 
 def summarise(tables: dict[str, pd.DataFrame]) -> pd.DataFrame:
     """Mean CD ×10⁴ per pair position, one row per run (method); plus the number of pairs."""
+    import pandas as pd
+
     out = {}
     for name, t in tables.items():
         means = t.groupby("pair").cd_x1e4.mean() if len(t) else pd.Series(dtype=float)

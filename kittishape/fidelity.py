@@ -28,14 +28,17 @@ from __future__ import annotations
 import math
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from kittishape.boxes import rotvec_to_matrix, undo_alignment
 from kittishape.errors import UserError
 from kittishape.formats.ply import read_ply
 from kittishape.nn_np import nn_sq_np
+
+if TYPE_CHECKING:  # pandas is imported where a table is made (~0.25 s): the stream needs none
+    import pandas as pd
 
 FUTURE = 5  # future fidelity looks this many frames ahead
 COLUMNS = ["track_id", "tracklet", "frame", "n_observed", "fidelity_x1e4", "future_frame",
@@ -95,6 +98,8 @@ def alignment_of(row) -> tuple[np.ndarray, np.ndarray]:
 
 def read_frames(seq_dir: Path) -> pd.DataFrame:
     """``frames.csv`` of a sequence's results folder (UserError if it is not one)."""
+    import pandas as pd
+
     p = Path(seq_dir) / "frames.csv"
     if not p.is_file():
         raise UserError(f"{seq_dir}: no frames.csv (not a finished kittishape run)")
@@ -118,6 +123,8 @@ def fidelity_table(seq_dir: Path, frames: pd.DataFrame | None = None,
         computed) and a one-line note when the run has no observed crops (made before
         ``_obs.ply`` files were written), else None.
     """
+    import pandas as pd
+
     seq_dir = Path(seq_dir)
     if frames is None:
         frames = read_frames(seq_dir)
@@ -221,6 +228,8 @@ def _streamed_rows(recs: list[dict] | None) -> list[dict] | None:
 
 def summarise_fidelity(tables: dict[str, pd.DataFrame]) -> pd.DataFrame:
     """Mean fidelity and future fidelity (×10⁴) per run, with the frame counts behind them."""
+    import pandas as pd
+
     out = {}
     for name, t in tables.items():
         out[name] = {
