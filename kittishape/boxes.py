@@ -23,13 +23,16 @@ def box_to_rect_pose(h: float, w: float, l: float, x: float, y: float, z: float,
     """
     c, s = math.cos(ry), math.sin(ry)
     # camera y points down: "up" is −y; heading after a yaw ry about camera y is (cos, 0, −sin)
-    ex = np.array([c, 0.0, -s])
-    ez = np.array([0.0, -1.0, 0.0])
-    ey = np.cross(ez, ex)
-    pose = np.eye(4)
-    pose[:3, 0], pose[:3, 1], pose[:3, 2] = ex, ey, ez
-    pose[:3, 3] = (x, y - h / 2.0, z)  # bottom centre → geometric centre
-    return pose
+    ex = (c, 0.0, -s)
+    ez = (0.0, -1.0, 0.0)
+    # ey = ez × ex in np.cross's products and differences (so its bits, zeros' signs included),
+    # in floats: a box's pose costs no small-array calls
+    ey = (ez[1] * ex[2] - ez[2] * ex[1], ez[2] * ex[0] - ez[0] * ex[2],
+          ez[0] * ex[1] - ez[1] * ex[0])
+    return np.array([[ex[0], ey[0], ez[0], x],
+                     [ex[1], ey[1], ez[1], y - h / 2.0],  # bottom centre → geometric centre
+                     [ex[2], ey[2], ez[2], z],
+                     [0.0, 0.0, 0.0, 1.0]])
 
 
 def rect_pose_to_box(pose: np.ndarray) -> tuple[float, float, float, float]:

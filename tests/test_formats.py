@@ -42,6 +42,32 @@ def test_velodyne_size_not_multiple_of_16(tmp_path):
         read_velodyne(p)
 
 
+def test_velodyne_values_checked_on_the_coordinates_only(tmp_path):
+    """A scan is read bit for bit and writable; a NaN or far coordinate makes it corrupt (with
+    the count), a NaN or huge reflectance does not; empty and missing files are refused."""
+    rng = np.random.default_rng(0)
+    scan = rng.uniform(-50, 50, (1000, 4)).astype(np.float32)
+    p = tmp_path / "000000.bin"
+    p.write_bytes(scan.tobytes())
+    got = read_velodyne(p)
+    assert got.dtype == np.float32 and got.flags.writeable and np.array_equal(got, scan)
+    odd = scan.copy()
+    odd[3, 3], odd[7, 3] = np.nan, 1e30
+    p.write_bytes(odd.tobytes())
+    assert np.array_equal(read_velodyne(p), odd, equal_nan=True)
+    for bad in (np.nan, np.inf, -2e4):
+        odd = scan.copy()
+        odd[[5, 9], 1] = bad
+        p.write_bytes(odd.tobytes())
+        with pytest.raises(UserError, match="2 of 1000 points"):
+            read_velodyne(p)
+    p.write_bytes(b"")
+    with pytest.raises(UserError, match="empty"):
+        read_velodyne(p)
+    with pytest.raises(UserError, match="not found"):
+        read_velodyne(tmp_path / "000001.bin")
+
+
 def test_label_02_and_ab3dmot_formats():
     gt = read_label_02(need(TRACKING / "training" / "label_02" / "0012.txt"))
     cars = [r for r in gt if r.type == "Car" and r.track_id == 1]

@@ -13,7 +13,9 @@ pandas APIs removed in 2.0 (see docs/design.md).
 
 from __future__ import annotations
 
+import functools
 import math
+import os
 import re
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -92,22 +94,29 @@ def read_velodyne(path: Path) -> np.ndarray:
         (truncated), or coordinates that are not finite numbers within 10 km.
     """
     path = Path(path)
+    size, scan = 0, None
     try:
-        data = path.read_bytes()
+        with open(path, "rb", buffering=0) as f:
+            size = os.fstat(f.fileno()).st_size
+            if size and size % 16 == 0:  # read straight into the array: no bytes object
+                scan = np.empty((size // 16, 4), "<f4")
+                size = f.readinto(memoryview(scan).cast("B"))
     except FileNotFoundError:
         raise BadScanError(path, "velodyne scan not found") from None
     except OSError as e:
         raise BadScanError(path, f"cannot read the scan ({e.strerror or e})") from None
-    if not data:
+    if not size:
         raise BadScanError(path, "empty scan file (0 B)")
-    if len(data) % 16:
-        raise BadScanError(path, f"size {len(data)} B is not a multiple of 16 "
+    if scan is None or size != 16 * len(scan):
+        raise BadScanError(path, f"size {size} B is not a multiple of 16 "
                                  "(truncated? N x 4 float32 expected)")
-    scan = np.frombuffer(data, dtype="<f4").reshape(-1, 4).astype(np.float32)
     xyz = scan[:, :3]
-    # one reduction for the common case (NaN propagates through max and fails the test)
-    if not np.abs(xyz).max() <= MAX_COORD:
+    # the common case in two contiguous reductions over all four columns (NaN propagates and
+    # fails them); only a scan that fails them has its coordinates looked at one by one
+    if not (scan.max() <= MAX_COORD and scan.min() >= -MAX_COORD):
         bad = ~(np.abs(xyz) <= MAX_COORD).all(axis=1)  # non-finite or too far
+        if not bad.any():  # it was the reflectance
+            return scan
         raise BadScanError(path, f"{int(bad.sum())} of {len(scan)} points have non-finite or "
                             f"implausible coordinates (beyond {MAX_COORD:.0f} m): corrupt")
     return scan
@@ -140,15 +149,22 @@ class Calib:
     Tr_velo_cam: np.ndarray  # (4, 4) velodyne → (unrectified) camera 0
     Tr_imu_velo: np.ndarray | None = None  # (4, 4) imu → velodyne
 
-    @property
+    # computed once (every box of a sequence takes them), read-only so that no caller can
+    # change them for the others
+    @functools.cached_property
     def velo_to_rect(self) -> np.ndarray:
         """(4, 4) velodyne → rectified camera."""
-        return self.R_rect @ self.Tr_velo_cam
+        return _frozen(self.R_rect @ self.Tr_velo_cam)
 
-    @property
+    @functools.cached_property
     def rect_to_velo(self) -> np.ndarray:
         """(4, 4) rectified camera → velodyne."""
-        return np.linalg.inv(self.velo_to_rect)
+        return _frozen(np.linalg.inv(self.velo_to_rect))
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
 
 
 def _homog(m: np.ndarray) -> np.ndarray:
