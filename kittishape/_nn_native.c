@@ -22,7 +22,10 @@
  *   threads > 1 splits the clouds of the batch over that many threads. The GIL is released.
  *
  * nn_sq(...) and chamfer(...): the nearest key alone (k = 1, no index), on a tree of boxes
- *   instead of the grid; see their section below.
+ *   instead of the grid; see their section below. A NaN or infinite coordinate in either
+ *   cloud: ValueError (checked here, so the callers need no pass of their own).
+ *
+ * cloud(p, n) -> capsule and cloud_nn_sq(q, r, out): nn_sq on trees built once; see below.
  *
  * near_xy(scan, n, stride, centres, reach2, b, counts) -> bytes: the crop's pre-filter for all
  *   of a scan's boxes in one pass (kittishape.frames.crop_boxes); see its section below.
@@ -1213,6 +1216,21 @@ static int chamfer_run(const double *a, int64_t n, const double *b, int64_t m, i
 #pragma GCC pop_options
 #endif
 
+/* nonzero if any of the n doubles is NaN or infinite (the entry points refuse those clouds:
+ * ValueError, as the Python side raised before calling) */
+static int any_nonfinite(const double *v, int64_t n)
+{
+    int bad = 0;
+    for (int64_t i = 0; i < n; i++) bad |= !isfinite(v[i]);
+    return bad;
+}
+
+static PyObject *nonfinite_error(void)
+{
+    PyErr_SetString(PyExc_ValueError, "neighbour search: points must be finite (got NaN or inf)");
+    return NULL;
+}
+
 /* nn_sq and chamfer: see the section's comment */
 static PyObject *nn_sq(PyObject *self, PyObject *args)
 {
@@ -1227,12 +1245,14 @@ static PyObject *nn_sq(PyObject *self, PyObject *args)
                ob.len != (Py_ssize_t)(n * sizeof(double))) {
         PyErr_SetString(PyExc_ValueError, "nn_sq: buffer sizes do not match (n, 3), (m, 3), (n,)");
     } else {
-        int failed;
+        int failed, bad;
         Py_BEGIN_ALLOW_THREADS
-        failed = nn1_run((const double *)qb.buf, n, (const double *)rb.buf, m,
-                         (double *)ob.buf);
+        bad = any_nonfinite((const double *)qb.buf, 3 * n) ||
+              any_nonfinite((const double *)rb.buf, 3 * m);
+        failed = bad ? 0 : nn1_run((const double *)qb.buf, n, (const double *)rb.buf, m,
+                                   (double *)ob.buf);
         Py_END_ALLOW_THREADS
-        ret = none_or_nomem(failed);
+        ret = bad ? nonfinite_error() : none_or_nomem(failed);
     }
     PyBuffer_Release(&qb);
     PyBuffer_Release(&rb);
@@ -1257,17 +1277,123 @@ static PyObject *chamfer(PyObject *self, PyObject *args)
         PyErr_SetString(PyExc_ValueError, "chamfer: buffer sizes do not match (n, 3), (m, 3), "
                                           "(n,), (m,)");
     } else {
-        int failed;
+        int failed, bad;
         Py_BEGIN_ALLOW_THREADS
-        failed = chamfer_run((const double *)ab.buf, n, (const double *)bb.buf, m, threads,
-                             (double *)xb.buf, (double *)yb.buf);
+        bad = any_nonfinite((const double *)ab.buf, 3 * n) ||
+              any_nonfinite((const double *)bb.buf, 3 * m);
+        failed = bad ? 0 : chamfer_run((const double *)ab.buf, n, (const double *)bb.buf, m,
+                                       threads, (double *)xb.buf, (double *)yb.buf);
         Py_END_ALLOW_THREADS
-        ret = none_or_nomem(failed);
+        ret = bad ? nonfinite_error() : none_or_nomem(failed);
     }
     PyBuffer_Release(&ab);
     PyBuffer_Release(&bb);
     PyBuffer_Release(&xb);
     PyBuffer_Release(&yb);
+    return ret;
+}
+
+/* ---- clouds: one tree per cloud, built once for many queries (kittishape.nn_np.Cloud: the
+ * result tables ask for each output several times). cloud(p (n, 3) f64, n) -> capsule: the tree
+ * of nn_sq / chamfer (their want_rep build) and a copy of the points (for a few queries, the
+ * brute-force pass of nn_sq). cloud_nn_sq(q, r, out (nq,) f64): nn_sq(q's points, r's points),
+ * the same keys; one side of chamfer is cloud_nn_sq(a, b) with a's tree as the sorted queries,
+ * exactly as chamfer_run pairs them. */
+typedef struct {
+    Bvh t;
+    double *pts; /* (n, 3) */
+    int64_t n;
+} Cloud;
+
+#define CLOUD_NAME "kittishape._nn_native.cloud"
+
+static void cloud_free(PyObject *cap)
+{
+    Cloud *c = (Cloud *)PyCapsule_GetPointer(cap, CLOUD_NAME);
+    if (!c) return;
+    bvh_free(&c->t);
+    free(c->pts);
+    free(c);
+}
+
+static PyObject *cloud(PyObject *self, PyObject *args)
+{
+    Py_buffer pb;
+    Py_ssize_t n;
+    if (!PyArg_ParseTuple(args, "y*n", &pb, &n)) return NULL;
+    PyObject *ret = NULL;
+    if (n < 1 || n > INT32_MAX / 2) {
+        PyErr_SetString(PyExc_ValueError, "cloud: bad size (need n >= 1)");
+    } else if (pb.len != (Py_ssize_t)(n * 3 * sizeof(double))) {
+        PyErr_SetString(PyExc_ValueError, "cloud: buffer size does not match (n, 3)");
+    } else {
+        Cloud *c = (Cloud *)calloc(1, sizeof *c);
+        int bad = 0, failed = 0;
+        if (c) {
+            Py_BEGIN_ALLOW_THREADS
+            bad = any_nonfinite((const double *)pb.buf, 3 * n);
+            if (!bad) {
+                c->pts = (double *)malloc((size_t)n * 3 * sizeof(double));
+                failed = !c->pts || bvh_build(&c->t, (const double *)pb.buf, n, 1);
+                if (!failed) memcpy(c->pts, pb.buf, (size_t)n * 3 * sizeof(double));
+            }
+            Py_END_ALLOW_THREADS
+            c->n = n;
+        }
+        if (bad) {
+            nonfinite_error();
+            free(c);
+        } else if (!c || failed) {
+            if (c) free(c->pts);
+            free(c);
+            PyErr_NoMemory();
+        } else {
+            ret = PyCapsule_New(c, CLOUD_NAME, cloud_free);
+            if (!ret) {
+                bvh_free(&c->t);
+                free(c->pts);
+                free(c);
+            }
+        }
+    }
+    PyBuffer_Release(&pb);
+    return ret;
+}
+
+static PyObject *cloud_nn_sq(PyObject *self, PyObject *args)
+{
+    PyObject *qc, *rc;
+    Py_buffer ob;
+    if (!PyArg_ParseTuple(args, "OOw*", &qc, &rc, &ob)) return NULL;
+    Cloud *q = (Cloud *)PyCapsule_GetPointer(qc, CLOUD_NAME);
+    Cloud *r = q ? (Cloud *)PyCapsule_GetPointer(rc, CLOUD_NAME) : NULL;
+    PyObject *ret = NULL;
+    if (!q || !r) {
+        /* PyCapsule_GetPointer set the error */
+    } else if (ob.len != (Py_ssize_t)(q->n * sizeof(double))) {
+        PyErr_SetString(PyExc_ValueError, "cloud_nn_sq: out must be (nq,) float64");
+    } else {
+        int failed = 0;
+        double *out = (double *)ob.buf;
+        Py_BEGIN_ALLOW_THREADS
+        if (q->n <= NN1_BRUTE) {
+            nn1_brute(q->pts, q->n, r->pts, r->n, out);
+        } else {
+            double *res = (double *)malloc((size_t)q->t.p.m * sizeof(double));
+            Pending *heap = (Pending *)malloc((size_t)(2 * r->t.leaves) * sizeof(Pending));
+            if (res && heap) {
+                bvh_query(&r->t, &q->t.p, res, heap);
+                for (int64_t i = 0; i < q->n; i++) out[i] = res[q->t.p.rep[i]];
+            } else {
+                failed = 1;
+            }
+            free(res);
+            free(heap);
+        }
+        Py_END_ALLOW_THREADS
+        ret = none_or_nomem(failed);
+    }
+    PyBuffer_Release(&ob);
     return ret;
 }
 
@@ -1815,6 +1941,10 @@ static PyMethodDef methods[] = {
      "icp(src (b, n, 3) f64, n_valid (b,) i64, tgt (b, m, 3) f64, b, n, m, rot (b, 3, 3) f64 "
      "in/out, trans (b, 3) f64 in/out, upright (b,) i64, iterations, tol, threads): "
      "point-to-point ICP, refine_pose's loop (keep = 1)"},
+    {"cloud", cloud, METH_VARARGS,
+     "cloud(p (n, 3) f64, n) -> capsule: the cloud's search tree, for cloud_nn_sq"},
+    {"cloud_nn_sq", cloud_nn_sq, METH_VARARGS,
+     "cloud_nn_sq(q cloud, r cloud, out (nq,) f64): nn_sq of q's points over r's, exact"},
     {"near_xy", near_xy, METH_VARARGS,
      "near_xy(scan (n, stride) f32, n, stride, centres (b, 2) f64, reach2 (b,) f64, b, "
      "counts (b,) i64 out) -> bytes: int64 rows within each box's reach in xy, box by box"},

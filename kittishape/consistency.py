@@ -14,7 +14,7 @@ import numpy as np
 
 from kittishape.errors import UserError
 from kittishape.formats.ply import read_ply
-from kittishape.nn_np import chamfer_np
+from kittishape.nn_np import Cloud, chamfer_clouds, chamfer_np
 
 if TYPE_CHECKING:  # pandas is imported where a table is made (~0.25 s): the stream needs none
     import pandas as pd
@@ -78,15 +78,19 @@ class StreamConsistency:
 
     def __init__(self) -> None:
         self.i = -1
-        self.prev: tuple[int, np.ndarray] | None = None
+        self.prev: tuple[int, Cloud] | None = None
 
-    def add(self, track_id: int, key: str, frame: int, points: np.ndarray) -> dict | None:
+    def add(self, track_id: int, key: str, frame: int, points: np.ndarray | Cloud
+            ) -> dict | None:
+        """``points``: the frame's output (M, 3), or its :class:`Cloud` (whose tree the next
+        pair reuses either way)."""
         self.i += 1
         row = None
+        cloud = points if isinstance(points, Cloud) else Cloud(points)
         if self.prev is not None and (self.i - 1) % GROUP != GROUP - 1:
             row = pair_row(track_id, key, self.i - 1, self.prev[0], frame,
-                           chamfer_np(self.prev[1], points))
-        self.prev = (frame, points)
+                           chamfer_clouds(self.prev[1], cloud))
+        self.prev = (frame, cloud)
         return row
 
 

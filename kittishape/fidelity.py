@@ -35,7 +35,7 @@ import numpy as np
 from kittishape.boxes import rotvec_to_matrix, undo_alignment
 from kittishape.errors import UserError
 from kittishape.formats.ply import read_ply
-from kittishape.nn_np import nn_sq_np
+from kittishape.nn_np import Cloud, nn_sq_clouds, nn_sq_np
 
 if TYPE_CHECKING:  # pandas is imported where a table is made (~0.25 s): the stream needs none
     import pandas as pd
@@ -58,6 +58,12 @@ def fidelity(observed: np.ndarray, output: np.ndarray) -> float:
     cloud is empty.
     """
     d = nn_sq(observed, output)
+    return float(1e4 * d.mean()) if len(d) else float("nan")
+
+
+def _fidelity(observed: Cloud, output: Cloud) -> float:
+    """:func:`fidelity` of two clouds (:class:`Cloud`), on their trees (the same value)."""
+    d = nn_sq_clouds(observed, output)
     return float(1e4 * d.mean()) if len(d) else float("nan")
 
 
@@ -196,20 +202,26 @@ class StreamFidelity:
     KEY = "fid"
 
     def __init__(self) -> None:
-        self.recent: dict[int, tuple[np.ndarray, dict]] = {}
+        self.recent: dict[int, tuple[Cloud, dict]] = {}
 
-    def add(self, rec: dict, observed: np.ndarray, output: np.ndarray) -> None:
+    def add(self, rec: dict, observed: np.ndarray, output: np.ndarray,
+            cloud: Cloud | None = None) -> None:
+        """``cloud``: ``output``'s :class:`Cloud` if the caller has one (its tree is reused:
+        for the frame's own fidelity when the alignment is the identity, and five frames on)."""
         f = int(rec["frame"])
         rv = [rec[f"align_r{a}"] for a in "xyz"]
         t = [rec[f"align_t{a}"] for a in "xyz"]
-        fid = fidelity(observed, to_tracker_frame(output, rv, t))
-        rec[self.KEY] = {"fidelity_x1e4": fid, "future_frame": None,
+        obs = Cloud(observed)
+        out = cloud if cloud is not None else Cloud(output)
+        in_tracker = (out if not any(_num(x) for x in (*rv, *t))  # the identity: the same points
+                      else Cloud(to_tracker_frame(output, rv, t)))
+        rec[self.KEY] = {"fidelity_x1e4": _fidelity(obs, in_tracker), "future_frame": None,
                          "future_fidelity_x1e4": np.nan}
         past = self.recent.pop(f - FUTURE, None)
         if past is not None:
             past[1][self.KEY]["future_frame"] = f
-            past[1][self.KEY]["future_fidelity_x1e4"] = fidelity(observed, past[0])
-        self.recent[f] = (output, rec)
+            past[1][self.KEY]["future_fidelity_x1e4"] = _fidelity(obs, past[0])
+        self.recent[f] = (out, rec)
         for g in [g for g in self.recent if g <= f - FUTURE]:
             del self.recent[g]
 

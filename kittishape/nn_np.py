@@ -96,11 +96,11 @@ def nn_sq_np(query: np.ndarray, ref: np.ndarray) -> np.ndarray:
     r = np.ascontiguousarray(ref, np.float64).reshape(-1, 3)
     if len(q) == 0 or len(r) == 0:
         return np.full(len(q), np.nan)
-    _finite(q, r)
-    if _NATIVE and _K1:  # the kernel's k = 1 path: the same keys, no top-k bookkeeping
+    if _NATIVE and _K1:  # the kernel's k = 1 path: the same keys (it refuses non-finite points)
         out = np.empty(len(q), np.float64)
         _nn_native.nn_sq(q, r, len(q), len(r), out)
         return out
+    _finite(q, r)
     return knn_np(q[None], r[None], 1)[1][0, :, 0]
 
 
@@ -123,11 +123,48 @@ def chamfer_np(a: np.ndarray, b: np.ndarray, workers: int = 1) -> float:
             raise ValueError(f"chamfer_np: {name} must be (N, 3) with N ≥ 1, got {x.shape}")
     if not (_NATIVE and _K1):
         return float(nn_sq_np(a, b).mean()) + float(nn_sq_np(b, a).mean())
-    _finite(a, b)
-    ab = np.empty(len(a), np.float64)
+    ab = np.empty(len(a), np.float64)  # (the kernel refuses non-finite points)
     ba = np.empty(len(b), np.float64)
     _nn_native.chamfer(a, b, len(a), len(b), max(1, int(workers)), ab, ba)
     return float(ab.mean()) + float(ba.mean())
+
+
+class Cloud:
+    """A point cloud with its search tree, built once for many nearest-neighbour queries (the
+    result tables query each output up to five times): :func:`nn_sq_clouds` and
+    :func:`chamfer_clouds` give :func:`nn_sq_np`'s and :func:`chamfer_np`'s values exactly.
+
+    Args:
+        points: (N, 3), converted to float64; N ≥ 1 and finite for the tree (else none is
+            built and the queries take the functions above, which say what is wrong).
+    """
+
+    __slots__ = ("points", "tree")
+
+    def __init__(self, points: np.ndarray) -> None:
+        self.points = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
+        self.tree = None
+        if _NATIVE and hasattr(_nn_native, "cloud") and len(self.points):
+            self.tree = _nn_native.cloud(self.points, len(self.points))
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def nn_sq_clouds(query: Cloud, ref: Cloud) -> np.ndarray:
+    """:func:`nn_sq_np` of two clouds (:class:`Cloud`), on their trees."""
+    if query.tree is None or ref.tree is None:
+        return nn_sq_np(query.points, ref.points)
+    out = np.empty(len(query), np.float64)
+    _nn_native.cloud_nn_sq(query.tree, ref.tree, out)
+    return out
+
+
+def chamfer_clouds(a: Cloud, b: Cloud) -> float:
+    """:func:`chamfer_np` of two clouds (:class:`Cloud`), on their trees (the same value)."""
+    if a.tree is None or b.tree is None:
+        return chamfer_np(a.points, b.points)
+    return float(nn_sq_clouds(a, b).mean()) + float(nn_sq_clouds(b, a).mean())
 
 
 def native_within_xy() -> bool:

@@ -59,7 +59,7 @@ from kittishape.formats.kitti import TrackRow, format_track_line, read_text
 from kittishape.formats.ply import write_ply
 from kittishape.frames import CropConfig, NormalisedFrame, crop_boxes, normalise_crop
 from kittishape.methods import Completion, CompletionMethod, make_method
-from kittishape.nn_np import chamfer_np
+from kittishape.nn_np import Cloud, chamfer_clouds
 from kittishape.tracklets import Tracklet, build_tracklets
 
 FIGURE_THREADS = 2  # threads computing a stream's figures (by tracklet), with overlap
@@ -639,12 +639,17 @@ class CompletionPipeline:
         the consistency and fidelity tables need (from the float32 points the PLYs hold, as
         recomputing them from the files would)."""
         t = time.perf_counter()
+        finite = len(points) and np.isfinite(points).all()
+        # one tree for the output's several queries (the PLY's float32 points are the output's
+        # own unless the method gave float64)
+        cloud = Cloud(points) if finite else None
         if gt is not None:
-            rec["cd_gt_x1e4"] = 1e4 * chamfer_np(output, gt / scale)
-        if len(points) and np.isfinite(points).all():
+            out = cloud if cloud is not None and output.dtype == np.float32 else Cloud(output)
+            rec["cd_gt_x1e4"] = 1e4 * chamfer_clouds(out, Cloud(gt / scale))
+        if finite:
             cons, fid = figures
-            rec[cons.KEY] = cons.add(tl.track_id, tl.key, int(rec["frame"]), points)
-            fid.add(rec, observed, points)
+            rec[cons.KEY] = cons.add(tl.track_id, tl.key, int(rec["frame"]), cloud)
+            fid.add(rec, observed, points, cloud)
         self.timings["figures_s"] += time.perf_counter() - t
 
     def _refined_box(self, nf: NormalisedFrame, comp: Completion) -> dict:

@@ -477,6 +477,24 @@ def test_within_xy_equals_brute_force(seed):
     assert nn_np.within_xy(pts, np.zeros((0, 2)), np.zeros(0)) == []
 
 
+@pytest.mark.parametrize("name", list(NN1_CLOUDS))
+def test_clouds_give_nn_sq_and_chamfer_values(name):
+    """Trees built once (Cloud) answer as the one-shot functions do, bit for bit: both ways,
+    few queries (the brute-force pass) and many, and the fallback without a tree."""
+    a, b = NN1_CLOUDS[name]
+    ca, cb = nn_np.Cloud(a), nn_np.Cloud(b)
+    assert np.array_equal(nn_np.nn_sq_clouds(ca, cb), nn_np.nn_sq_np(a, b))
+    assert np.array_equal(nn_np.nn_sq_clouds(cb, ca), brute_nn_sq(b, a))
+    assert nn_np.chamfer_clouds(ca, cb) == chamfer_np(a, b)
+    few = nn_np.Cloud(a[:5])
+    assert np.array_equal(nn_np.nn_sq_clouds(few, cb), brute_nn_sq(a[:5], b))
+    bare = nn_np.Cloud(np.zeros((0, 3)))
+    assert bare.tree is None and nn_np.nn_sq_clouds(bare, cb).shape == (0,)
+    if ca.tree is not None:  # the kernel refuses non-finite points when it builds
+        with pytest.raises(ValueError, match="finite"):
+            nn_np.Cloud(np.full((100, 3), np.nan))
+
+
 def test_within_xy_kernel_arguments():
     if not nn_np.native_within_xy():
         pytest.skip("the neighbour kernel is not built")
