@@ -251,6 +251,8 @@ def run_batch(base: PipelineConfig, seqs: list[int], opts: BatchOptions,
     if weights is not None:
         base = replace(base, weights=str(weights))
     method = cached_method(base)  # bad weights: a usage error before any work
+    if method.io_threads:  # the tables' pandas (~0.25 s) while the network runs, not after
+        _import_in_background("pandas")
     net = getattr(method, "net", None)
     n_in = getattr(getattr(net, "cfg", None), "n_points", None)
     base = replace(base, crop=replace(base.crop, n_points=points or n_in or 2048))
@@ -275,6 +277,21 @@ def run_batch(base: PipelineConfig, seqs: list[int], opts: BatchOptions,
                              loads)
         write_summary(result)
     return result
+
+
+def _import_in_background(*modules: str) -> None:
+    """Import modules on a daemon thread: worth it beside a method that leaves the GIL for
+    long (the network); beside a Python-bound one the import only competes for the GIL."""
+    import importlib
+
+    def load() -> None:
+        for m in modules:
+            try:
+                importlib.import_module(m)
+            except Exception:  # the import where it is used reports it
+                return
+
+    threading.Thread(target=load, name="kittishape-import", daemon=True).start()
 
 
 def _plan(base: PipelineConfig, seqs: list[int], opts: BatchOptions, method: CompletionMethod,
