@@ -1117,6 +1117,22 @@ static void nn1_brute(const double *q, int64_t n, const double *r, int64_t m, do
 }
 
 /* out[i] = the smallest key of q[i] (n, 3) over r (m, 3), m >= 1; -1 if out of memory. */
+/* out[i] = the smallest key over the tree t of input point i of the sorted queries qs (n of
+ * them, qs->rep mapping each to its distinct point); -1 if out of memory. */
+static int query_sorted(const Bvh *t, const Sorted *qs, int64_t n, double *out)
+{
+    double *res = (double *)malloc((size_t)qs->m * sizeof(double));
+    Pending *heap = (Pending *)malloc((size_t)(2 * t->leaves) * sizeof(Pending));
+    const int ok = res && heap;
+    if (ok) {
+        bvh_query(t, qs, res, heap);
+        for (int64_t i = 0; i < n; i++) out[i] = res[qs->rep[i]];
+    }
+    free(res);
+    free(heap);
+    return ok ? 0 : -1;
+}
+
 static int nn1_run(const double *q, int64_t n, const double *r, int64_t m, double *out)
 {
     if (n <= NN1_BRUTE) {
@@ -1130,18 +1146,10 @@ static int nn1_run(const double *q, int64_t n, const double *r, int64_t m, doubl
         bvh_free(&t);
         return -1;
     }
-    double *res = (double *)malloc((size_t)qs.m * sizeof(double));
-    Pending *heap = (Pending *)malloc((size_t)(2 * t.leaves) * sizeof(Pending));
-    const int ok = res && heap;
-    if (ok) {
-        bvh_query(&t, &qs, res, heap);
-        for (int64_t i = 0; i < n; i++) out[i] = res[qs.rep[i]];
-    }
-    free(res);
-    free(heap);
+    const int failed = query_sorted(&t, &qs, n, out);
     sorted_free(&qs);
     bvh_free(&t);
-    return ok ? 0 : -1;
+    return failed;
 }
 
 /* chamfer: a tree on each cloud, each one's sorted points the other's queries */
@@ -1168,17 +1176,7 @@ typedef struct {
 static void *half_query(void *arg)
 {
     Half *h = (Half *)arg;
-    Side *s = h->mine;
-    double *res = (double *)malloc((size_t)s->t.p.m * sizeof(double));
-    Pending *heap = (Pending *)malloc((size_t)(2 * h->other->t.leaves) * sizeof(Pending));
-    if (res && heap) {
-        bvh_query(&h->other->t, &s->t.p, res, heap);
-        for (int64_t i = 0; i < s->n; i++) h->out[i] = res[s->t.p.rep[i]];
-    } else {
-        s->failed = 1;
-    }
-    free(res);
-    free(heap);
+    if (query_sorted(&h->other->t, &h->mine->t.p, h->mine->n, h->out)) h->mine->failed = 1;
     return NULL;
 }
 
@@ -1307,13 +1305,17 @@ typedef struct {
 
 #define CLOUD_NAME "kittishape._nn_native.cloud"
 
-static void cloud_free(PyObject *cap)
+static void cloud_release(Cloud *c)
 {
-    Cloud *c = (Cloud *)PyCapsule_GetPointer(cap, CLOUD_NAME);
-    if (!c) return;
     bvh_free(&c->t);
     free(c->pts);
     free(c);
+}
+
+static void cloud_free(PyObject *cap)
+{
+    Cloud *c = (Cloud *)PyCapsule_GetPointer(cap, CLOUD_NAME);
+    if (c) cloud_release(c);
 }
 
 static PyObject *cloud(PyObject *self, PyObject *args)
@@ -1349,11 +1351,7 @@ static PyObject *cloud(PyObject *self, PyObject *args)
             PyErr_NoMemory();
         } else {
             ret = PyCapsule_New(c, CLOUD_NAME, cloud_free);
-            if (!ret) {
-                bvh_free(&c->t);
-                free(c->pts);
-                free(c);
-            }
+            if (!ret) cloud_release(c);
         }
     }
     PyBuffer_Release(&pb);
@@ -1376,20 +1374,8 @@ static PyObject *cloud_nn_sq(PyObject *self, PyObject *args)
         int failed = 0;
         double *out = (double *)ob.buf;
         Py_BEGIN_ALLOW_THREADS
-        if (q->n <= NN1_BRUTE) {
-            nn1_brute(q->pts, q->n, r->pts, r->n, out);
-        } else {
-            double *res = (double *)malloc((size_t)q->t.p.m * sizeof(double));
-            Pending *heap = (Pending *)malloc((size_t)(2 * r->t.leaves) * sizeof(Pending));
-            if (res && heap) {
-                bvh_query(&r->t, &q->t.p, res, heap);
-                for (int64_t i = 0; i < q->n; i++) out[i] = res[q->t.p.rep[i]];
-            } else {
-                failed = 1;
-            }
-            free(res);
-            free(heap);
-        }
+        if (q->n <= NN1_BRUTE) nn1_brute(q->pts, q->n, r->pts, r->n, out);
+        else failed = query_sorted(&r->t, &q->t.p, q->n, out) != 0;
         Py_END_ALLOW_THREADS
         ret = none_or_nomem(failed);
     }
