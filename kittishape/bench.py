@@ -169,10 +169,10 @@ def bench_model(net: TemporalCompletionNet, batches=(1, 8, 32), reps: int = 3,
 
 
 def bench_crop(root: Path, seq: int, tracks: Path, frames: int = 30) -> dict:
-    """Reading + cropping time per scan for every confident track box of a sequence (through the
-    per-scan crop index, as the pipeline crops)."""
+    """Reading + cropping time per scan for every confident track box of a sequence (a frame's
+    boxes together, as the pipeline crops)."""
     from kittishape.datasets.kitti_tracking import KittiTrackingSequence
-    from kittishape.frames import CropConfig, ScanIndex, normalise_frame
+    from kittishape.frames import CropConfig, crop_boxes, normalise_crop
     from kittishape.pipeline import AB3DMOT_CAR_THRESHOLD
     from kittishape.tracklets import build_tracklets
 
@@ -188,13 +188,12 @@ def bench_crop(root: Path, seq: int, tracks: Path, frames: int = 30) -> dict:
     rng = np.random.default_rng(0)
     for f in scans:
         t = time.perf_counter()
-        scan = s.scan(f)[:, :3]
+        scan = s.scan(f)
         t_read += time.perf_counter() - t
         t = time.perf_counter()
         rows = by_frame.get(f, [])
-        index = ScanIndex(scan) if len(rows) > 1 else None
-        for r in rows:
-            normalise_frame(scan, r, s.calib, CropConfig(), "b", rng, index)
+        for r, crop in zip(rows, crop_boxes(scan, rows, s.calib, CropConfig())):
+            normalise_crop(crop, r, CropConfig(), "b", rng)
             boxes += 1
         t_crop += time.perf_counter() - t
     n = max(len(scans), 1)

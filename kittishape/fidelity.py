@@ -19,8 +19,9 @@ included), from the files a run writes:
   changes between t and t + 5 are taken out by the tracker's boxes. It asks whether the
   completion predicts the sides of the car seen later, which an observation alone cannot.
 
-Nearest-neighbour distances use :func:`kittishape.nn_np.nn_sq_np` (float64, the tie rule's
-keys; the values of :func:`kittishape.ops.knn.nn_sq_dist` without a torch import).
+Nearest-neighbour distances are :func:`kittishape.nn_np.nn_sq_np`'s (float64, the tie rule's
+keys; the values of :func:`kittishape.ops.knn.nn_sq_dist` without a torch import), on trees
+built once per cloud (:class:`kittishape.nn_np.Cloud`).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ import numpy as np
 from kittishape.boxes import rotvec_to_matrix, undo_alignment
 from kittishape.errors import UserError
 from kittishape.formats.ply import read_ply
-from kittishape.nn_np import Cloud, nn_sq_clouds, nn_sq_np
+from kittishape.nn_np import Cloud, nn_sq_clouds
 
 if TYPE_CHECKING:  # pandas is imported where a table is made (~0.25 s): the stream needs none
     import pandas as pd
@@ -45,26 +46,18 @@ COLUMNS = ["track_id", "tracklet", "frame", "n_observed", "fidelity_x1e4", "futu
            "future_fidelity_x1e4"]
 
 
-def nn_sq(query: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    """(N,) squared distance from every point of ``query`` (N, 3) to its nearest in ``ref``
-    (M, 3), float64."""
-    return nn_sq_np(query, ref)
-
-
-def fidelity(observed: np.ndarray, output: np.ndarray) -> float:
+def fidelity(observed: np.ndarray | Cloud, output: np.ndarray | Cloud) -> float:
     """One-sided mean squared NN distance from ``observed`` to ``output`` ×10⁴.
 
-    Both (N, 3) / (M, 3) in the same normalised frame (metres / box diagonal). NaN if either
-    cloud is empty.
+    Both (N, 3) / (M, 3) in the same normalised frame (metres / box diagonal), or their
+    :class:`Cloud` (whose tree is reused; the same value). NaN if either cloud is empty.
     """
-    d = nn_sq(observed, output)
+    d = nn_sq_clouds(_cloud(observed), _cloud(output))
     return float(1e4 * d.mean()) if len(d) else float("nan")
 
 
-def _fidelity(observed: Cloud, output: Cloud) -> float:
-    """:func:`fidelity` of two clouds (:class:`Cloud`), on their trees (the same value)."""
-    d = nn_sq_clouds(observed, output)
-    return float(1e4 * d.mean()) if len(d) else float("nan")
+def _cloud(x: np.ndarray | Cloud) -> Cloud:
+    return x if isinstance(x, Cloud) else Cloud(x)
 
 
 def obs_name(ply: str) -> str:
@@ -81,10 +74,14 @@ def to_tracker_frame(points: np.ndarray, rotvec, t) -> np.ndarray:
         t: (3,) its translation (``align_t*``). NaN counts as 0 (no alignment), ±inf as the
             largest float (NumPy's ``nan_to_num``).
     """
-    rv, tt = [_num(x) for x in rotvec], [_num(x) for x in t]
-    if not (any(rv) or any(tt)):  # a method that does not align: the identity, as below
-        return np.array(points, np.float64)
-    return undo_alignment(points, rotvec_to_matrix(np.array(rv)), np.array(tt))
+    return undo_alignment(points, rotvec_to_matrix(np.array([_num(x) for x in rotvec])),
+                          np.array([_num(x) for x in t]))
+
+
+def no_alignment(rotvec, t) -> bool:
+    """Whether (``rotvec``, ``t``) is the identity once NaN counts as 0 (a method that does not
+    align): :func:`to_tracker_frame` then gives the points themselves."""
+    return not any(_num(x) for x in (*rotvec, *t))
 
 
 def _num(x) -> float:
@@ -213,14 +210,13 @@ class StreamFidelity:
         t = [rec[f"align_t{a}"] for a in "xyz"]
         obs = Cloud(observed)
         out = cloud if cloud is not None else Cloud(output)
-        in_tracker = (out if not any(_num(x) for x in (*rv, *t))  # the identity: the same points
-                      else Cloud(to_tracker_frame(output, rv, t)))
-        rec[self.KEY] = {"fidelity_x1e4": _fidelity(obs, in_tracker), "future_frame": None,
+        in_tracker = out if no_alignment(rv, t) else Cloud(to_tracker_frame(output, rv, t))
+        rec[self.KEY] = {"fidelity_x1e4": fidelity(obs, in_tracker), "future_frame": None,
                          "future_fidelity_x1e4": np.nan}
         past = self.recent.pop(f - FUTURE, None)
         if past is not None:
             past[1][self.KEY]["future_frame"] = f
-            past[1][self.KEY]["future_fidelity_x1e4"] = _fidelity(obs, past[0])
+            past[1][self.KEY]["future_fidelity_x1e4"] = fidelity(obs, past[0])
         self.recent[f] = (out, rec)
         for g in [g for g in self.recent if g <= f - FUTURE]:
             del self.recent[g]

@@ -153,7 +153,7 @@ def crop_box(scan_xyz: np.ndarray, row: TrackRow, calib: Calib, cfg: CropConfig,
     o2v = object_to_velo(row, calib)
     diag = box_diagonal(row)
     # cheap cylinder pre-filter in velodyne xy before the full transform
-    reach = diag / 2 + cfg.margin
+    reach = _reach(diag, cfg)
     if index is None:
         d = scan_xyz[:, :2] - o2v[:2, 3]
         near = scan_xyz[(d * d).sum(axis=1) <= reach * reach, :3]
@@ -171,15 +171,20 @@ def crop_boxes(scan_xyz: np.ndarray, rows: list[TrackRow], calib: Calib, cfg: Cr
     :class:`ScanIndex` (several boxes) or the whole scan (one)."""
     if not rows:
         return []
-    o2vs = [object_to_velo(r, calib) for r in rows]
-    diags = [box_diagonal(r) for r in rows]
     if not (native_within_xy() and scan_xyz.dtype == np.float32):
         index = ScanIndex(scan_xyz) if len(rows) > 1 else None
         return [crop_box(scan_xyz, r, calib, cfg, index) for r in rows]
-    reach2 = [(d / 2 + cfg.margin) * (d / 2 + cfg.margin) for d in diags]
-    near = within_xy(scan_xyz, [o2v[:2, 3] for o2v in o2vs], reach2)
+    o2vs = [object_to_velo(r, calib) for r in rows]
+    diags = [box_diagonal(r) for r in rows]
+    near = within_xy(scan_xyz, [o2v[:2, 3] for o2v in o2vs],
+                     [_reach(d, cfg) * _reach(d, cfg) for d in diags])
     return [(_in_box(scan_xyz[idx, :3], r, o2v, cfg), o2v, d)
             for idx, r, o2v, d in zip(near, rows, o2vs, diags)]
+
+
+def _reach(diag: float, cfg: CropConfig) -> float:
+    """The pre-filter's radius in xy around a box centre (metres): half the diagonal + margin."""
+    return diag / 2 + cfg.margin
 
 
 def _in_box(near: np.ndarray, row: TrackRow, o2v: np.ndarray, cfg: CropConfig) -> np.ndarray:
