@@ -74,8 +74,9 @@ def cli() -> None:
 @click.option("--weights", type=click.Path(path_type=Path), default=None,
               help="Network weights (.safetensors) [default: $KITTISHAPE_WEIGHTS, else the "
                    "shipped weights].")
-@click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True,
-              help="Frames of concurrent tracklets completed per forward pass.")
+@click.option("--batch-size", type=click.IntRange(1), default=2, show_default=True,
+              help="Frames of concurrent tracklets completed per forward pass (batches run side "
+                   "by side on the cores, one torch thread each).")
 @click.option("--min-score", type=float, default=None,
               help="Keep tracks whose mean score reaches this [default: 3.24 for tracker "
                    "output, AB3DMOT's Car threshold; none for gt].")
@@ -620,9 +621,11 @@ def benchmark(weights, preset, root, seq, tracks, batches, reps, model, e2e, e2e
         click.echo("parameters: " + ", ".join(f"{k} {v:,}" for k, v in counts.items()))
         rows = bench_model(torch_net, tuple(int(b) for b in batches.split(",")), reps, fast)
         click.echo(table(rows))
-        click.echo("x_floor: ms per object over the FLOP floor; max_diff_vs_fp32: max output "
-                   "coordinate difference to fp32 (normalised units), cd_vs_fp32_x1e4: Chamfer "
-                   "distance x1e4 to the fp32 output, both on the fixed input")
+        click.echo("ms_per_object: one step on all threads; side_by_side_ms: one step per "
+                   "thread at once, one torch thread each (as `complete` runs its batches)")
+        click.echo("x_floor(_side): ms per object over the FLOP floor; max_diff_vs_fp32: max "
+                   "output coordinate difference to fp32 (normalised units), cd_vs_fp32_x1e4: "
+                   "Chamfer distance x1e4 to the fp32 output, both on the fixed input")
     if e2e:
         methods = tuple(m.strip() for m in e2e_methods.split(",") if m.strip())
         rows, facts = bench_end_to_end(torch_net if preset else None, weights, methods,

@@ -145,11 +145,43 @@ def time_step(net: TemporalCompletionNet, batch: int, dtype: torch.dtype, reps: 
     return float(np.median(ts)) / batch * 1e3
 
 
+def time_side_by_side(net: TemporalCompletionNet, batch: int, dtype: torch.dtype,
+                      reps: int = 3, workers: int | None = None) -> float:
+    """Milliseconds per object when ``workers`` online steps of ``batch`` rows (disjoint
+    tracklets) run at once on threads of one torch thread each, as ``complete`` runs a frame's
+    batches: the wall time of each round over ``workers · batch`` objects, median of ``reps``
+    rounds after two warm-up rounds. ``workers`` None: the torch thread count."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    workers = workers or torch.get_num_threads()
+    x = (torch.rand(batch, net.cfg.n_points, 3) - 0.5).to(dtype)
+    box = typical_box(batch) if net.cfg.box_input else None
+    states = [[TrackState() for _ in range(batch)] for _ in range(workers)]
+
+    def one(st: list[TrackState]) -> None:
+        if torch.get_num_threads() != 1:  # per thread: the caller's setting stays
+            torch.set_num_threads(1)
+        with torch.no_grad():
+            net.step(st, x, box=box)
+
+    ts = []
+    with ThreadPoolExecutor(workers) as pool:
+        for i in range(2 + reps):
+            t = time.perf_counter()
+            for f in [pool.submit(one, st) for st in states]:
+                f.result()
+            if i >= 2:
+                ts.append(time.perf_counter() - t)
+    return float(np.median(ts)) / (workers * batch) * 1e3
+
+
 def bench_model(net: TemporalCompletionNet, batches=(1, 8, 32), reps: int = 3,
                 bf16: bool | None = None) -> list[dict]:
-    """ms/object for each batch size and precision, with the FLOP floor (FLOPs / measured matmul
-    peak) and, for bf16, the max point difference to fp32 on the fixed input. bf16 rows only
-    where bf16 is fast here (``bf16`` None: detect)."""
+    """ms/object for each batch size and precision: one step on all torch threads, and
+    steps side by side on one torch thread each (:func:`time_side_by_side`, how ``complete``
+    runs the network); the FLOP floor (FLOPs / measured matmul peak) and, for bf16, the max
+    point difference to fp32 on the fixed input. bf16 rows only where bf16 is fast here
+    (``bf16`` None: detect)."""
     flops = model_flops(net, 1)
     rows = []
     fast = bf16_is_fast() if bf16 is None else bf16
@@ -161,10 +193,13 @@ def bench_model(net: TemporalCompletionNet, batches=(1, 8, 32), reps: int = 3,
         diff, cd = (0.0, 0.0) if dtype == torch.float32 else precision_cost(net, dtype)
         for b in batches:
             ms = time_step(m, b, dtype, reps)
+            side = time_side_by_side(m, b, dtype, reps)
+            floor = flops / peak * 1e3
             rows.append({"precision": prec, "batch": b, "ms_per_object": ms,
-                         "gflop_per_object": flops / 1e9, "matmul_peak_gflops": peak / 1e9,
-                         "flop_floor_ms": flops / peak * 1e3, "x_floor": ms / (flops / peak * 1e3),
-                         "max_diff_vs_fp32": diff, "cd_vs_fp32_x1e4": cd})
+                         "side_by_side_ms": side, "flop_floor_ms": floor, "x_floor": ms / floor,
+                         "x_floor_side": side / floor, "gflop_per_object": flops / 1e9,
+                         "matmul_peak_gflops": peak / 1e9, "max_diff_vs_fp32": diff,
+                         "cd_vs_fp32_x1e4": cd})
     return rows
 
 

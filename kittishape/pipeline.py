@@ -84,7 +84,7 @@ class PipelineConfig:
     out: str = "results"
     method: str = "temporal"
     weights: str | None = None  # None: the default weights (resolved: see resolve_weights)
-    batch_size: int = 8
+    batch_size: int = 2
     min_score: float | None = None  # None: AB3DMOT's 3.24 for tracker files, none for gt
     frames: tuple[int, int] | None = None
     seed: int = 0
@@ -459,9 +459,10 @@ class CompletionPipeline:
                 raise UserError(f"{cfg_path} is unreadable (corrupt?): pass --overwrite to "
                                 "start this sequence again, or choose another --out") from None
             if old != ident:
-                diff = sorted(k for k in ident if old.get(k) != ident[k])
+                diff = [_setting_change(k, old.get(k), ident[k])
+                        for k in sorted(ident) if old.get(k) != ident[k]]
                 raise UserError(
-                    f"{out} holds a run with other settings ({', '.join(diff)}): "
+                    f"{out} holds a run with other settings ({'; '.join(diff)}): "
                     "pass --overwrite or choose another --out"
                 )
         elif out.exists() and any(out.iterdir()):
@@ -574,12 +575,13 @@ class CompletionPipeline:
                   steppers=None) -> list[tuple[Tracklet, NormalisedFrame, Completion]]:
         """Run the method on one frame's crops, in batches of ``batch_size``.
 
-        ``steppers``: a pool of single-threaded workers (see :meth:`stream`); a frame of several
-        batches runs them there side by side, a one-batch frame here on the torch threads."""
+        ``steppers``: a pool of single-threaded workers (see :meth:`stream`): the batches run
+        there, side by side, a one-batch frame's too (one torch thread beat two at the small
+        batches, where the pool's wake-ups cost more than the second core gives)."""
         chunks = [ready[i : i + self.cfg.batch_size]
                   for i in range(0, len(ready), self.cfg.batch_size)]
         t = time.perf_counter()
-        if steppers is not None and len(chunks) > 1:
+        if steppers is not None:
             jobs = [steppers.submit(_step_one_thread, self.method,
                                     [states[tl.key] for tl, _ in c], [nf for _, nf in c])
                     for c in chunks]
@@ -714,6 +716,15 @@ class CompletionPipeline:
             lines.append(format_track_line(row, with_score=True))
         atomic_write_text(self.out_dir / "refined_tracks.txt", "\n".join(lines) + "\n")
         return df
+
+
+def _setting_change(key: str, was: Any, now: Any) -> str:
+    """``key``, with both values where they are short (a batch size, a seed: what to pass to
+    resume the old run); a long one (the weights' hash, a crop config) by its name alone."""
+    if all(isinstance(v, (int, float, str, bool, type(None))) and len(str(v)) <= 16
+           for v in (was, now)):
+        return f"{key} {was} there, {now} here"
+    return key
 
 
 def _step_one_thread(method: CompletionMethod, states: list, frames: list) -> list[Completion]:

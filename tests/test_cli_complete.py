@@ -85,6 +85,8 @@ def test_rerun_skips_and_settings_guard(tiny_root: Path, tmp_path: Path):
     assert again.exit_code == 0 and "2 finished tracklet(s) skipped" in again.output
     other = CliRunner().invoke(cli, [str(a) for a in [*base, "--method", "raw"]])
     assert other.exit_code == 2 and "--overwrite" in other.output
+    # each differing setting named, with both values where they are short
+    assert "(method accumulate there, raw here)" in other.output
     assert ply.read_bytes() == before
     over = run(*base, "--method", "raw", "--overwrite", "-q")
     assert over.exit_code == 0
