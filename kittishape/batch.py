@@ -23,6 +23,7 @@ builds the method (loads the network) once and keeps it for all its tasks.
 
 from __future__ import annotations
 
+import math
 import re
 import threading
 import time
@@ -30,7 +31,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
+
 from kittishape.errors import NoTracksError, UserError
+from kittishape.formats.table import read_rows, to_csv
 from kittishape.methods import CompletionMethod
 from kittishape.pipeline import (
     CompletionPipeline,
@@ -251,7 +255,9 @@ def run_batch(base: PipelineConfig, seqs: list[int], opts: BatchOptions,
     if weights is not None:
         base = replace(base, weights=str(weights))
     method = cached_method(base)  # bad weights: a usage error before any work
-    if method.io_threads:  # the tables' pandas (~0.25 s) while the network runs, not after
+    if method.io_threads and not opts.quiet:
+        # the printed summary's pandas (~0.2 s) while the network runs, not after (the tables
+        # need none)
         _import_in_background("pandas")
     net = getattr(method, "net", None)
     n_in = getattr(getattr(net, "cfg", None), "n_points", None)
@@ -436,47 +442,38 @@ def _execute_dask(plans: list[_Plan], opts: BatchOptions, sha: str | None, say: 
 # --------------------------------------------------------------------------------- the summary
 def sequence_row(outcome: SeqOutcome, out: Path) -> dict:
     """One summary row, from the sequence's files (so a resumed run writes the same row)."""
-    import pandas as pd
-
     row = dict.fromkeys(SUMMARY_COLUMNS, "")
     row.update(seq=outcome.name, status=outcome.status, error=outcome.error)
     d = out / outcome.name
-    frames = _read_csv(d / "frames.csv")
-    cons = _read_csv(d / "consistency.csv")
-    if frames is not None and "status" in frames:
-        counts = frames.status.value_counts()
-        row.update(tracklets=frames.tracklet.nunique(), frames=len(frames),
-                   bad_scans=frames.frame[frames.status == "bad_scan"].nunique(),
-                   **{s: int(counts.get(s, 0)) for s in
-                      ("ok", "too_few_points", "no_scan", "bad_scan")})
-    if cons is not None and "cd_x1e4" in cons:
-        row.update(pairs=len(cons), cd_x1e4=float(cons.cd_x1e4.mean()) if len(cons) else "")
-    return {k: (v if not (isinstance(v, float) and pd.isna(v)) else "") for k, v in row.items()}
+    frames = read_rows(d / "frames.csv")
+    cons = read_rows(d / "consistency.csv")
+    if frames is not None and "status" in frames[0]:
+        rows = frames[1]
+        status = [r["status"] for r in rows]
+        row.update(tracklets=len({r["tracklet"] for r in rows if r.get("tracklet")}),
+                   frames=len(rows),
+                   bad_scans=len({r.get("frame") for r in rows if r["status"] == "bad_scan"}),
+                   **{s: status.count(s) for s in ("ok", "too_few_points", "no_scan",
+                                                   "bad_scan")})
+    if cons is not None and "cd_x1e4" in cons[0]:
+        try:
+            cd = np.array([float(r["cd_x1e4"]) for r in cons[1] if r["cd_x1e4"] != ""])
+        except ValueError:  # a damaged table: no figure rather than a wrong one
+            cd = np.array([])
+        row.update(pairs=len(cons[1]), cd_x1e4=float(cd.mean()) if len(cd) else "")
+    return {k: (v if not (isinstance(v, float) and math.isnan(v)) else "") for k, v in row.items()}
 
 
-def _read_csv(p: Path):
-    import pandas as pd
-
-    if not p.is_file():
-        return None
-    try:
-        return pd.read_csv(p, dtype={"tracklet": str}, keep_default_na=True)
-    except (ValueError, OSError, UnicodeDecodeError, pd.errors.ParserError):
-        return None
-
-
-def summary_table(result: BatchResult):
-    import pandas as pd
-
-    return pd.DataFrame([sequence_row(o, result.out) for o in result.outcomes],
-                        columns=SUMMARY_COLUMNS)
+def summary_table(result: BatchResult) -> list[dict]:
+    """One :func:`sequence_row` per sequence of the run."""
+    return [sequence_row(o, result.out) for o in result.outcomes]
 
 
 def write_summary(result: BatchResult) -> Path:
     from kittishape.formats.atomic import atomic_write_text
 
     p = result.out / "summary.csv"
-    atomic_write_text(p, summary_table(result).to_csv(index=False, float_format="%.6g"))
+    atomic_write_text(p, to_csv(summary_table(result), SUMMARY_COLUMNS, "%.6g"))
     return p
 
 
@@ -497,11 +494,10 @@ def format_summary_table(result: BatchResult) -> str:
     lines = ["".join(cell(h, w, i) for i, (h, w) in enumerate(zip(heads, widths)))]
     lines.append("-" * len(lines[0]))
     secs = {o.name: o.seconds for o in result.outcomes}
-    for r in t.itertuples(index=False):
-        d = r._asdict()
+    for d in t:
         line = "".join(cell(d[c], w, i) for i, (c, w) in enumerate(zip(cols, widths)))
-        lines.append(line + (f"  {secs[r.seq]:.0f} s" if secs.get(r.seq) else ""))
-    num = {c: int(sum(int(v) for v in t[c] if v != "")) for c in cols[2:8]}
+        lines.append(line + (f"  {secs[d['seq']]:.0f} s" if secs.get(d["seq"]) else ""))
+    num = {c: sum(int(d[c]) for d in t if d[c] != "") for c in cols[2:8]}
     n_failed = len(result.failed)
     lines.append("-" * len(lines[0]))
     lines.append(f"{len(t)} sequence(s): {n_failed} failed, {num['bad_scans']} bad scan(s), "

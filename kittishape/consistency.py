@@ -105,6 +105,20 @@ def _streamed_rows(key: str, recs: list[dict] | None) -> list[dict] | None:
     return [r[StreamConsistency.KEY] for r in ok if r[StreamConsistency.KEY] is not None]
 
 
+def streamed_table(records: dict[str, list[dict]]) -> list[dict] | None:
+    """The table's rows (:func:`consistency_table`'s, in its order: tracklets by key, pairs
+    in frame order) from the pairs the stream kept on the records, without pandas; None if a
+    tracklet with completed frames lacks them (older records: the PLYs are needed)."""
+    rows: list[dict] = []
+    for key in sorted(k for k, recs in records.items()
+                      if any(r.get("status") == "ok" for r in recs)):
+        got = _streamed_rows(key, records[key])
+        if got is None:
+            return None
+        rows += got
+    return rows
+
+
 FRAME_NEEDS = ("track_id", "tracklet", "frame", "status", "ply")
 
 

@@ -234,6 +234,20 @@ def _streamed_rows(recs: list[dict] | None) -> list[dict] | None:
                          r[StreamFidelity.KEY]["future_fidelity_x1e4"]) for r in ok]
 
 
+def streamed_table(records: dict[str, list[dict]]) -> list[dict] | None:
+    """The table's rows (:func:`fidelity_table`'s, in its order: tracklets by key, frames in
+    order) from the figures the stream kept on the records, without pandas; None if a tracklet
+    with completed frames lacks them (older records: the PLYs are needed)."""
+    rows: list[dict] = []
+    for key in sorted(k for k, recs in records.items()
+                      if any(r.get("status") == "ok" for r in recs)):
+        got = _streamed_rows(records[key])
+        if got is None:
+            return None
+        rows += got
+    return rows
+
+
 def summarise_fidelity(tables: dict[str, pd.DataFrame]) -> pd.DataFrame:
     """Mean fidelity and future fidelity (×10⁴) per run, with the frame counts behind them."""
     import pandas as pd

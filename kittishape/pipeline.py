@@ -57,6 +57,7 @@ from kittishape.fidelity import StreamFidelity
 from kittishape.formats.atomic import atomic_write_text, remove_stale_temps
 from kittishape.formats.kitti import TrackRow, format_track_line, read_text
 from kittishape.formats.ply import write_ply
+from kittishape.formats.table import to_csv
 from kittishape.frames import CropConfig, NormalisedFrame, crop_boxes, normalise_crop
 from kittishape.methods import Completion, CompletionMethod, make_method
 from kittishape.nn_np import Cloud, chamfer_clouds
@@ -371,7 +372,7 @@ class CompletionPipeline:
         tracklet, then run.json (``complete: false`` and the error if the run stopped)."""
         stats = stats or StreamStats()
         t0 = time.perf_counter()
-        frames_df = self._write_tables()
+        n_rows = self._write_tables()
         timings = dict(stats.timings)
         timings["tables_s"] = time.perf_counter() - t0
         n_scans = max(stats.scans_read, 1)
@@ -379,7 +380,7 @@ class CompletionPipeline:
             1e3 * (timings.get("read_s", 0.0) + timings.get("crop_s", 0.0)) / n_scans)
         done = self.skipped
         summary = RunSummary(self.out_dir, len(self.tracklets), done, stats.frames_completed,
-                             len(frames_df), timings, stats.bad_scans, error is None)
+                             n_rows, timings, stats.bad_scans, error is None)
         atomic_write_text(self.out_dir / "run.json", json.dumps(
             {"complete": error is None, "error": error, "tracklets": summary.tracklets,
              "skipped_finished": done, "frames_completed": stats.frames_completed,
@@ -678,10 +679,12 @@ class CompletionPipeline:
         recs.sort(key=lambda r: r["frame"])
         atomic_write_text(self._track_dir(t) / "track.json", json.dumps(recs, default=_json_num))
 
-    def _write_tables(self):
-        import pandas as pd
-
-        from kittishape.consistency import consistency_table
+    def _write_tables(self) -> int:
+        """frames.csv, consistency.csv, fidelity.csv and refined_tracks.txt from the finished
+        tracklets' records; returns the number of frame rows. The figures come from what the
+        stream kept on the records, without pandas (:mod:`kittishape.formats.table`); records
+        from before that take them from the PLYs, through pandas."""
+        from kittishape import consistency, fidelity
 
         recs: list[dict] = []
         by_tracklet: dict[str, list[dict]] = {}
@@ -694,28 +697,36 @@ class CompletionPipeline:
                                     "again")
                 recs += got
                 by_tracklet[t.key] = got
-        df = pd.DataFrame(recs, columns=FRAME_COLUMNS)
-        if len(df):
-            df = df.sort_values(["frame", "track_id", "tracklet"], kind="stable")
+        recs.sort(key=lambda r: (r["frame"], r["track_id"], r["tracklet"]))
         # 9 digits: the alignment columns must give back the poses the figures were taken with
-        atomic_write_text(self.out_dir / "frames.csv", df.to_csv(index=False, float_format="%.9g"))
-        # the figures the stream kept on the records (the PLYs only for older records)
-        cons = consistency_table(self.out_dir, df, by_tracklet)
-        atomic_write_text(self.out_dir / "consistency.csv",
-                          cons.to_csv(index=False, float_format="%.6g"))
-        from kittishape.fidelity import fidelity_table
+        atomic_write_text(self.out_dir / "frames.csv", to_csv(recs, FRAME_COLUMNS, "%.9g"))
+        tables = {"consistency.csv": (consistency.streamed_table(by_tracklet),
+                                      consistency.COLUMNS, consistency.consistency_table),
+                  "fidelity.csv": (fidelity.streamed_table(by_tracklet), fidelity.COLUMNS,
+                                   lambda *a: fidelity.fidelity_table(*a)[0])}
+        df = None
+        for name, (rows, columns, from_plys) in tables.items():
+            if rows is not None:
+                text = to_csv(rows, columns, "%.6g")
+            else:
+                if df is None:
+                    import pandas as pd
 
-        fid, _ = fidelity_table(self.out_dir, df, by_tracklet)
-        atomic_write_text(self.out_dir / "fidelity.csv", fid.to_csv(index=False,
-                                                                    float_format="%.6g"))
+                    df = pd.DataFrame(recs, columns=FRAME_COLUMNS)
+                text = from_plys(self.out_dir, df, by_tracklet).to_csv(index=False,
+                                                                       float_format="%.6g")
+            atomic_write_text(self.out_dir / name, text)
         lines = []
-        for r in df[df.status == "ok"].itertuples():
-            row = TrackRow(int(r.frame), int(r.track_id), str(r.type), r.h, r.w, r.l,
-                           r.ref_x, r.ref_y, r.ref_z, r.ref_ry,
-                           r.score if math.isfinite(r.score) else 1.0)
+        for r in recs:
+            if r["status"] != "ok":
+                continue
+            score = r.get("score")
+            row = TrackRow(int(r["frame"]), int(r["track_id"]), str(r["type"]), r["h"], r["w"],
+                           r["l"], r["ref_x"], r["ref_y"], r["ref_z"], r["ref_ry"],
+                           score if score is not None and math.isfinite(score) else 1.0)
             lines.append(format_track_line(row, with_score=True))
         atomic_write_text(self.out_dir / "refined_tracks.txt", "\n".join(lines) + "\n")
-        return df
+        return len(recs)
 
 
 def _setting_change(key: str, was: Any, now: Any) -> str:

@@ -168,6 +168,23 @@ def test_serial_run_does_not_import_dask(tiny_root, tmp_path):
     assert out.stdout.strip() == "[]"
 
 
+def test_quiet_light_run_imports_neither_pandas_nor_torch(tiny_root, tmp_path):
+    """``complete -q`` of a light method writes its tables without pandas and needs no torch
+    (each import ~0.2 s and more, against a whole run of ~2 s on the dense sequence)."""
+    code = ("import sys; from click.testing import CliRunner; from cli.main import cli; "
+            f"r = CliRunner().invoke(cli, ['complete', '--seq', '3', '--root', {str(tiny_root)!r},"
+            f" '--tracks', 'gt', '--method', 'accumulate', '--out', {str(tmp_path / 'o')!r}, "
+            "'-q']); assert r.exit_code == 0, r.output; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('pandas', 'torch')))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+    summary = (tmp_path / "o" / "summary.csv").read_text().splitlines()
+    assert summary[0].startswith("seq,status,tracklets,frames,ok")
+    assert summary[1].startswith("0003,done,2,")
+
+
 def test_unreachable_scheduler_is_one_line(tiny_root, tmp_path):
     pytest.importorskip("distributed")
     import dask

@@ -1,10 +1,12 @@
-"""KITTI readers on real files and on broken ones."""
+"""KITTI readers on real files and on broken ones; the results tables' CSV writer."""
 
 from __future__ import annotations
 
 import math
+import random
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from kittishape.errors import UserError
@@ -15,6 +17,7 @@ from kittishape.formats.kitti import (
     read_tracks,
     read_velodyne,
 )
+from kittishape.formats.table import read_rows, to_csv
 from tests.conftest import AB3DMOT, TRACKING, need
 
 
@@ -107,3 +110,41 @@ def test_calib_missing_key(tmp_path):
     p.write_text("P2: 1 0 0 0 0 1 0 0 0 0 1 0\nR_rect 1 0 0 0 1 0 0 0 1\n")
     with pytest.raises(UserError, match="Tr_velo_cam"):
         read_calib(p)
+
+
+# ------------------------------------------------------------------------ results tables (CSV)
+_TRICKY = [0, 1, -3, 10**12, 1.5, -0.0, 0.1, 1e-7, 1e20, float("nan"), float("inf"),
+           -float("inf"), None, "", "a,b", 'q"x', "x\ny", " lead", True, False, np.float64(2.5),
+           np.int64(7), np.float32(0.3)]
+
+
+@pytest.mark.parametrize("fmt", ["%.6g", "%.9g"])
+def test_table_csv_is_what_pandas_writes(fmt):
+    """Random rows of awkward values (ints and floats mixed with missing ones, NaN, inf, -0,
+    strings needing quotes, booleans, numpy scalars, absent keys): the same bytes as
+    ``DataFrame(rows, columns).to_csv(index=False, float_format=fmt)``."""
+    rng = random.Random(0)
+    for _ in range(400):
+        cols = [f"c{i}" for i in range(rng.randint(1, 4))]
+        kinds = [rng.sample(_TRICKY, rng.randint(1, 4)) for _ in cols]
+        rows = [{c: rng.choice(k) for c, k in zip(cols, kinds) if rng.random() < 0.9}
+                for _ in range(rng.randint(0, 5))]
+        want = pd.DataFrame(rows, columns=cols).to_csv(index=False, float_format=fmt)
+        assert to_csv(rows, cols, fmt) == want, rows
+
+
+def test_table_rows_read_back(tmp_path):
+    p = tmp_path / "t.csv"
+    p.write_text(to_csv([{"a": 1, "b": "x,y", "c": float("nan")}, {"a": 2, "b": 'q"t'}],
+                        ["a", "b", "c"], "%.6g"))
+    head, rows = read_rows(p)
+    assert head == ["a", "b", "c"]
+    assert rows == [{"a": "1", "b": "x,y", "c": ""}, {"a": "2", "b": 'q"t', "c": ""}]
+    short = tmp_path / "short.csv"  # a short row is padded (pandas: NaN)
+    short.write_text("a,b\n1\n")
+    assert read_rows(short) == (["a", "b"], [{"a": "1", "b": ""}])
+    for name, data in (("long.csv", b"a,b\n1,2,3\n"), ("empty.csv", b""),
+                       ("latin.csv", b"a\n\xff\n")):
+        (tmp_path / name).write_bytes(data)
+        assert read_rows(tmp_path / name) is None, name
+    assert read_rows(tmp_path / "absent.csv") is None

@@ -101,6 +101,16 @@ def test_tables_from_the_records_equal_the_ones_from_the_plys(stream_root, weigh
         r.pop("cons", None)
     mixed = consistency_table(seq, records=records)
     assert mixed.to_csv(index=False, float_format="%.6g") == (seq / "consistency.csv").read_text()
+    # and a rerun over such a track.json (finished tracklets skipped, tables rebuilt) writes
+    # the tables through that fallback, with the same bytes
+    before = {n: (seq / n).read_bytes() for n in ("consistency.csv", "fidelity.csv",
+                                                 "frames.csv", "refined_tracks.txt")}
+    tj = next(p for p in seq.glob("*/track.json") if json.loads(p.read_text())[0]["tracklet"]
+              == key)
+    tj.write_text(json.dumps([{k: v for k, v in r.items() if k not in ("cons", "fid")}
+                              for r in json.loads(tj.read_text())]))
+    _complete(stream_root, out, "temporal", weights)
+    assert {n: (seq / n).read_bytes() for n in before} == before
 
 
 def test_scan_index_crops_the_same_points():
