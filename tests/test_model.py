@@ -81,6 +81,27 @@ def test_batched_tracklets_equal_one_by_one(net):
             torch.testing.assert_close(single[0], batched[t][i], atol=2e-5, rtol=1e-4)
 
 
+@pytest.mark.skipif(torch.get_num_threads() < 2, reason="needs 2 torch threads")
+def test_small_batches_on_one_thread_give_the_same_bits(monkeypatch):
+    """A batch of up to ``SMALL_BATCH`` rows steps on one torch thread (faster there); the
+    caller's thread count is restored and the outputs are those of a step on all threads."""
+    import kittishape.model.network as network
+
+    torch.manual_seed(0)
+    big = TemporalCompletionNet(PRESETS["cpu512"]).eval()
+    x = torch.rand(2, 1, big.cfg.n_points, 3) - 0.5
+    box = network.typical_box(1)
+    threads = torch.get_num_threads()
+    outs = {}
+    for small in (network.SMALL_BATCH, 0):  # 0: every batch on all threads
+        monkeypatch.setattr(network, "SMALL_BATCH", small)
+        states = [TrackState()]
+        outs[small] = [big.step(states, x[t], box=box).final for t in range(2)]
+        assert torch.get_num_threads() == threads
+    for a, b in zip(*outs.values()):
+        torch.testing.assert_close(a, b, atol=0, rtol=0)
+
+
 def test_tracklets_of_different_ages_batch_together(net):
     torch.manual_seed(2)
     a = torch.rand(3, TINY.n_points, 3) - 0.5

@@ -3,6 +3,7 @@ stage 2 (refinement over a sliding window), with per-tracklet state kept outside
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import torch
@@ -19,6 +20,27 @@ FAR = 10.0  # normalised units: beyond any ball query of the unit-ball clouds
 
 # l, w, h / diagonal of KITTI's mean car (3.90 × 1.62 × 1.51 m): benchmarks and examples
 TYPICAL_BOX = (0.870, 0.362, 0.337)
+
+
+# batches of up to this many rows run on one torch thread: there the pool's wake-ups cost
+# more than a second core gives (batch 1: 15.9 ms on one thread, 24-27 ms on two; batch 2:
+# 30 against 39-40; batch 4 even; batch 8: 101-105 against 81-100; docs/design.md, part 6)
+SMALL_BATCH = 2
+
+
+@contextmanager
+def _threads_at_most(n: int):
+    """This thread's torch thread count capped at ``n`` for the block (the outputs do not
+    depend on it), then restored."""
+    old = torch.get_num_threads()
+    if old <= n:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 def typical_box(batch: int) -> torch.Tensor:
@@ -138,8 +160,9 @@ class TemporalCompletionNet(nn.Module):
                     if win:
                         past[i, j] = win[0].to(dev)
                         valid[i, j] = True
-        out = self.forward(partial, hidden, past, valid, refine=refine, temporal=temporal,
-                           box=box)
+        with _threads_at_most(1 if b <= SMALL_BATCH else torch.get_num_threads()):
+            out = self.forward(partial, hidden, past, valid, refine=refine, temporal=temporal,
+                               box=box)
         for i, s in enumerate(states):
             if temporal:
                 s.hidden = out.hidden[:, i].detach().float().cpu()
