@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import json
 import logging
 import os
@@ -156,31 +157,31 @@ def test_two_workers_equal_the_serial_run(sim_root, small_weights, dask_cluster,
     assert tree(tmp_path / "sched") == serial
 
 
-def test_serial_run_does_not_import_dask(tiny_root, tmp_path):
+def _loaded_by_complete(root: Path, out: Path, method: str, packages: tuple[str, ...]
+                        ) -> list[str]:
+    """The modules of ``packages`` that ``complete -q`` of ``method`` loaded, in a fresh
+    interpreter."""
     code = ("import sys; from click.testing import CliRunner; from cli.main import cli; "
-            f"r = CliRunner().invoke(cli, ['complete', '--seq', '3', '--root', {str(tiny_root)!r},"
-            f" '--tracks', 'gt', '--method', 'raw', '--out', {str(tmp_path / 'o')!r}, '-q']); "
+            f"r = CliRunner().invoke(cli, ['complete', '--seq', '3', '--root', {str(root)!r}, "
+            f"'--tracks', 'gt', '--method', {method!r}, '--out', {str(out)!r}, '-q']); "
             "assert r.exit_code == 0, r.output; "
-            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')))")
-    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
-                         timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "[]"
+            f"print(sorted(m for m in sys.modules if m.split('.')[0] in {packages!r}))")
+    got = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True,
+                         text=True, timeout=300)
+    assert got.returncode == 0, got.stderr
+    return ast.literal_eval(got.stdout.strip())
+
+
+def test_serial_run_does_not_import_dask(tiny_root, tmp_path):
+    assert _loaded_by_complete(tiny_root, tmp_path / "o", "raw", ("dask", "distributed")) == []
 
 
 def test_quiet_light_run_imports_neither_pandas_nor_torch(tiny_root, tmp_path):
     """``complete -q`` of a light method writes its tables without pandas and needs no torch
     (each import ~0.2 s and more, against a whole run of ~2 s on the dense sequence)."""
-    code = ("import sys; from click.testing import CliRunner; from cli.main import cli; "
-            f"r = CliRunner().invoke(cli, ['complete', '--seq', '3', '--root', {str(tiny_root)!r},"
-            f" '--tracks', 'gt', '--method', 'accumulate', '--out', {str(tmp_path / 'o')!r}, "
-            "'-q']); assert r.exit_code == 0, r.output; "
-            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('pandas', 'torch')))")
-    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
-                         timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "[]"
-    summary = (tmp_path / "o" / "summary.csv").read_text().splitlines()
+    out = tmp_path / "o"
+    assert _loaded_by_complete(tiny_root, out, "accumulate", ("pandas", "torch")) == []
+    summary = (out / "summary.csv").read_text().splitlines()
     assert summary[0].startswith("seq,status,tracklets,frames,ok")
     assert summary[1].startswith("0003,done,2,")
 
