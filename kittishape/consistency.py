@@ -7,6 +7,7 @@ group the CD (×10⁴, normalised canonical frame) between outputs k and k+1 is 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -44,9 +45,9 @@ def consistency_table(seq_dir: Path, frames: pd.DataFrame | None = None,
     ok = frames[frames.status == "ok"].sort_values(["tracklet", "frame"])
     rows = []
     for key, g in ok.groupby("tracklet", sort=False):
-        streamed = _streamed_rows(str(key), (records or {}).get(str(key)))
-        if streamed is not None:
-            rows += streamed
+        kept = kept_records((records or {}).get(str(key)), StreamConsistency.KEY)
+        if kept is not None:
+            rows += _pairs(kept)
             continue
         plys = list(g.ply)
         fr = list(g.frame)
@@ -94,29 +95,37 @@ class StreamConsistency:
         return row
 
 
-def _streamed_rows(key: str, recs: list[dict] | None) -> list[dict] | None:
-    """The pair rows kept on a tracklet's records, or None unless every completed record has
-    its entry."""
+def kept_records(recs: list[dict] | None, key: str) -> list[dict] | None:
+    """A tracklet's completed records in frame order, if each carries the figures the stream
+    kept under ``key``; None if not (no records, or an older run's: its PLYs are needed)."""
     if not recs:
         return None
     ok = sorted((r for r in recs if r.get("status") == "ok"), key=lambda r: r["frame"])
-    if not ok or not all(StreamConsistency.KEY in r for r in ok):
-        return None
-    return [r[StreamConsistency.KEY] for r in ok if r[StreamConsistency.KEY] is not None]
+    return ok if all(key in r for r in ok) else None
+
+
+def kept_table(records: dict[str, list[dict]], key: str,
+               rows_of: Callable[[list[dict]], list[dict]]) -> list[dict] | None:
+    """A figures table's rows from what the stream kept on the records, without pandas, in
+    the order of the functions that read the PLYs (tracklets by key, frames in order):
+    ``rows_of`` turns one tracklet's :func:`kept_records` into its rows. None if a tracklet
+    lacks them."""
+    rows: list[dict] = []
+    for k in sorted(records):
+        kept = kept_records(records[k], key)
+        if kept is None:
+            return None
+        rows += rows_of(kept)
+    return rows
+
+
+def _pairs(kept: list[dict]) -> list[dict]:
+    return [r[StreamConsistency.KEY] for r in kept if r[StreamConsistency.KEY] is not None]
 
 
 def streamed_table(records: dict[str, list[dict]]) -> list[dict] | None:
-    """The table's rows (:func:`consistency_table`'s, in its order: tracklets by key, pairs
-    in frame order) from the pairs the stream kept on the records, without pandas; None if a
-    tracklet with completed frames lacks them (older records: the PLYs are needed)."""
-    rows: list[dict] = []
-    for key in sorted(k for k, recs in records.items()
-                      if any(r.get("status") == "ok" for r in recs)):
-        got = _streamed_rows(key, records[key])
-        if got is None:
-            return None
-        rows += got
-    return rows
+    """:func:`consistency_table`'s rows from the pairs kept on the records (:func:`kept_table`)."""
+    return kept_table(records, StreamConsistency.KEY, _pairs)
 
 
 FRAME_NEEDS = ("track_id", "tracklet", "frame", "status", "ply")

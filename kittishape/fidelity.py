@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from kittishape.boxes import rotvec_to_matrix, undo_alignment
+from kittishape.consistency import kept_records, kept_table
 from kittishape.errors import UserError
 from kittishape.formats.ply import read_ply
 from kittishape.nn_np import Cloud, nn_sq_clouds
@@ -135,9 +136,9 @@ def fidelity_table(seq_dir: Path, frames: pd.DataFrame | None = None,
     rows: list[dict] = []
     n_missing = 0
     for key, g in ok.groupby("tracklet", sort=False):
-        streamed = _streamed_rows((records or {}).get(str(key)))
-        if streamed is not None:
-            rows += streamed
+        kept = kept_records((records or {}).get(str(key)), StreamFidelity.KEY)
+        if kept is not None:
+            rows += _kept_rows(kept)
             continue
         recs, missing = _tracklet_rows(seq_dir, str(key), list(g.itertuples()))
         rows += recs
@@ -222,30 +223,17 @@ class StreamFidelity:
             del self.recent[g]
 
 
-def _streamed_rows(recs: list[dict] | None) -> list[dict] | None:
-    if not recs:
-        return None
-    ok = sorted((r for r in recs if r.get("status") == "ok"), key=lambda r: r["frame"])
-    if not ok or not all(StreamFidelity.KEY in r for r in ok):
-        return None
+def _kept_rows(kept: list[dict]) -> list[dict]:
     return [fidelity_row(int(r["track_id"]), str(r["tracklet"]), int(r["frame"]),
                          int(r["n_points"]), r[StreamFidelity.KEY]["fidelity_x1e4"],
                          r[StreamFidelity.KEY]["future_frame"],
-                         r[StreamFidelity.KEY]["future_fidelity_x1e4"]) for r in ok]
+                         r[StreamFidelity.KEY]["future_fidelity_x1e4"]) for r in kept]
 
 
 def streamed_table(records: dict[str, list[dict]]) -> list[dict] | None:
-    """The table's rows (:func:`fidelity_table`'s, in its order: tracklets by key, frames in
-    order) from the figures the stream kept on the records, without pandas; None if a tracklet
-    with completed frames lacks them (older records: the PLYs are needed)."""
-    rows: list[dict] = []
-    for key in sorted(k for k, recs in records.items()
-                      if any(r.get("status") == "ok" for r in recs)):
-        got = _streamed_rows(records[key])
-        if got is None:
-            return None
-        rows += got
-    return rows
+    """:func:`fidelity_table`'s rows from the figures kept on the records
+    (:func:`kittishape.consistency.kept_table`)."""
+    return kept_table(records, StreamFidelity.KEY, _kept_rows)
 
 
 def summarise_fidelity(tables: dict[str, pd.DataFrame]) -> pd.DataFrame:
