@@ -127,52 +127,45 @@ def precision_cost(net: TemporalCompletionNet, dtype: torch.dtype) -> tuple[floa
     return float(np.abs(got - ref).max()), 1e4 * float(np.mean(cd))
 
 
-def time_step(net: TemporalCompletionNet, batch: int, dtype: torch.dtype, reps: int = 3
-              ) -> float:
+def time_step(net: TemporalCompletionNet, batch: int, dtype: torch.dtype, reps: int = 3,
+              workers: int = 0) -> float:
     """Milliseconds per object of an online step (window full) at a batch size: the median of
-    ``reps`` timed steps after two warm-up steps."""
-    x = (torch.rand(batch, net.cfg.n_points, 3) - 0.5).to(dtype)
-    states = [TrackState() for _ in range(batch)]
-    box = typical_box(batch) if net.cfg.box_input else None
-    ts = []
-    with torch.no_grad():
-        for _ in range(2):
-            net.step(states, x, box=box)
-        for _ in range(reps):
-            t = time.perf_counter()
-            net.step(states, x, box=box)
-            ts.append(time.perf_counter() - t)
-    return float(np.median(ts)) / batch * 1e3
+    ``reps`` timed rounds after two warm-up rounds.
 
-
-def time_side_by_side(net: TemporalCompletionNet, batch: int, dtype: torch.dtype,
-                      reps: int = 3, workers: int | None = None) -> float:
-    """Milliseconds per object when ``workers`` online steps of ``batch`` rows (disjoint
-    tracklets) run at once on threads of one torch thread each, as ``complete`` runs a frame's
-    batches: the wall time of each round over ``workers · batch`` objects, median of ``reps``
-    rounds after two warm-up rounds. ``workers`` None: the torch thread count."""
+    ``workers`` 0: one step per round on this thread (all torch threads); n ≥ 1: n steps of
+    disjoint tracklets at once per round, on threads of one torch thread each, as
+    ``complete`` runs a frame's batches (the round's wall time over its n · batch objects).
+    """
     from concurrent.futures import ThreadPoolExecutor
 
-    workers = workers or torch.get_num_threads()
     x = (torch.rand(batch, net.cfg.n_points, 3) - 0.5).to(dtype)
     box = typical_box(batch) if net.cfg.box_input else None
-    states = [[TrackState() for _ in range(batch)] for _ in range(workers)]
+    states = [[TrackState() for _ in range(batch)] for _ in range(max(workers, 1))]
 
     def one(st: list[TrackState]) -> None:
-        if torch.get_num_threads() != 1:  # per thread: the caller's setting stays
+        if workers and torch.get_num_threads() != 1:  # per thread: the caller's stays
             torch.set_num_threads(1)
         with torch.no_grad():
             net.step(st, x, box=box)
 
     ts = []
-    with ThreadPoolExecutor(workers) as pool:
+    with ThreadPoolExecutor(max(workers, 1)) as pool:
         for i in range(2 + reps):
             t = time.perf_counter()
-            for f in [pool.submit(one, st) for st in states]:
-                f.result()
+            if workers:
+                for f in [pool.submit(one, st) for st in states]:
+                    f.result()
+            else:
+                one(states[0])
             if i >= 2:
                 ts.append(time.perf_counter() - t)
-    return float(np.median(ts)) / (workers * batch) * 1e3
+    return float(np.median(ts)) / (len(states) * batch) * 1e3
+
+
+def time_side_by_side(net: TemporalCompletionNet, batch: int, dtype: torch.dtype,
+                      reps: int = 3, workers: int | None = None) -> float:
+    """:func:`time_step` with ``workers`` steps side by side (None: the torch thread count)."""
+    return time_step(net, batch, dtype, reps, workers or torch.get_num_threads())
 
 
 def bench_model(net: TemporalCompletionNet, batches=(1, 8, 32), reps: int = 3,

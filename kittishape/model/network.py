@@ -3,7 +3,7 @@ stage 2 (refinement over a sliding window), with per-tracklet state kept outside
 
 from __future__ import annotations
 
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 
 import torch
@@ -29,14 +29,14 @@ SMALL_BATCH = 2
 
 
 @contextmanager
-def _threads_at_most(n: int):
-    """This thread's torch thread count capped at ``n`` for the block (the outputs do not
-    depend on it), then restored."""
+def _one_thread():
+    """This thread on one torch thread for the block (the outputs do not depend on it), then
+    back to its own count."""
     old = torch.get_num_threads()
-    if old <= n:
+    if old == 1:
         yield
         return
-    torch.set_num_threads(n)
+    torch.set_num_threads(1)
     try:
         yield
     finally:
@@ -160,7 +160,7 @@ class TemporalCompletionNet(nn.Module):
                     if win:
                         past[i, j] = win[0].to(dev)
                         valid[i, j] = True
-        with _threads_at_most(1 if b <= SMALL_BATCH else torch.get_num_threads()):
+        with _one_thread() if b <= SMALL_BATCH else nullcontext():
             out = self.forward(partial, hidden, past, valid, refine=refine, temporal=temporal,
                                box=box)
         for i, s in enumerate(states):
