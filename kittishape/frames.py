@@ -176,8 +176,8 @@ def crop_boxes(scan_xyz: np.ndarray, rows: list[TrackRow], calib: Calib, cfg: Cr
         return [crop_box(scan_xyz, r, calib, cfg, index) for r in rows]
     o2vs = [object_to_velo(r, calib) for r in rows]
     diags = [box_diagonal(r) for r in rows]
-    near = within_xy(scan_xyz, [o2v[:2, 3] for o2v in o2vs],
-                     [_reach(d, cfg) * _reach(d, cfg) for d in diags])
+    reach = [_reach(d, cfg) for d in diags]
+    near = within_xy(scan_xyz, [o2v[:2, 3] for o2v in o2vs], [r * r for r in reach])
     return [(_in_box(scan_xyz[idx, :3], r, o2v, cfg), o2v, d)
             for idx, r, o2v, d in zip(near, rows, o2vs, diags)]
 
