@@ -1,27 +1,31 @@
-"""Builds the native kernels; all other metadata is in pyproject.toml.
+"""The packages and the native kernels (kittishape/native/); all other metadata is in
+pyproject.toml.
 
-The kernels are optional: without a C compiler the install still succeeds and the ops fall back
-(``kittishape.ops.fps`` to its NumPy loop, ``kittishape.ops.knn`` to scipy's cKDTree,
-``kittishape.model.fused`` to plain torch): same indices, outputs within rounding, slower.
+``cli/`` stays at the top of the repository (the commands, one module per group) and installs
+as ``kittishape.cli``, never as a top-level package named ``cli``.
+
+The kernels are optional: without a C compiler the install still succeeds and
+:mod:`kittishape.native` says once that each consumer takes its fallback (NumPy, scipy's cKDTree,
+plain torch): same indices, outputs within rounding, slower. The C needs POSIX threads.
 """
 
-import sys
-
-from setuptools import Extension, setup
+from setuptools import Extension, find_packages, setup
 
 # no -ffast-math and no contraction into FMA: the kernels must round as their references do
-flags = ["/O2", "/fp:precise"] if sys.platform == "win32" else ["-O3", "-ffp-contract=off"]
-link = [] if sys.platform == "win32" else ["-pthread"]
+FLAGS = ["-O3", "-ffp-contract=off", "-pthread"]
+NATIVE = "kittishape/native"
 
 
-setup(ext_modules=[
-    Extension("kittishape.ops._fps_native", ["kittishape/ops/_fps_native.c"],
-              extra_compile_args=flags + link, extra_link_args=link, optional=True),
-    Extension("kittishape._nn_native", ["kittishape/_nn_native.c"],
-              extra_compile_args=flags + link, extra_link_args=link, optional=True),
-    # `omp simd` reductions only (no OpenMP runtime)
-    Extension("kittishape.ops._fused_native", ["kittishape/ops/_fused_native.c"],
-              extra_compile_args=flags + link + ([] if sys.platform == "win32"
-                                                 else ["-fopenmp-simd"]),
-              extra_link_args=link, optional=True),
+def kernel(name: str, sources: list[str], extra: tuple[str, ...] = ()) -> Extension:
+    return Extension(f"kittishape.native.{name}", [f"{NATIVE}/{s}" for s in sources],
+                     depends=[f"{NATIVE}/threads.h"], extra_compile_args=FLAGS + list(extra),
+                     extra_link_args=["-pthread"], optional=True)
+
+
+setup(packages=[*find_packages(include=["kittishape", "kittishape.*"]), "kittishape.cli"],
+      package_dir={"kittishape.cli": "cli"},
+      ext_modules=[
+    kernel("_nn", ["nn.c"]),
+    kernel("_fps", ["fps.c"]),
+    kernel("_fused", ["fused.c"], ("-fopenmp-simd",)),  # `omp simd` reductions, no runtime
 ])

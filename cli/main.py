@@ -129,7 +129,7 @@ def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, mi
     cannot be read fails and the others go on. Exit status: 0 all done, 1 a sequence failed,
     2 a usage error.
     """
-    from kittishape.batch import (
+    from kittishape.run.batch import (
         EMBEDDED_DEFAULT_SEQS,
         BatchOptions,
         available_sequences,
@@ -137,8 +137,8 @@ def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, mi
         parse_seqs,
         run_batch,
     )
-    from kittishape.frames import CropConfig
-    from kittishape.pipeline import PipelineConfig
+    from kittishape.run.pipeline import PipelineConfig
+    from kittishape.tracking.frames import CropConfig
 
     root = root or _env_root()
     if root is None:
@@ -174,7 +174,7 @@ def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, mi
     if not quiet:
         import pandas as pd
 
-        from kittishape.consistency import format_summary, summarise
+        from kittishape.metrics.consistency import format_summary, summarise
 
         cons = [pd.read_csv(o.summary.out_dir / "consistency.csv") for o in done
                 if (o.summary.out_dir / "consistency.csv").is_file()]
@@ -183,7 +183,7 @@ def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, mi
         fids = [pd.read_csv(o.summary.out_dir / "fidelity.csv") for o in done
                 if (o.summary.out_dir / "fidelity.csv").is_file()]
         if fids:
-            from kittishape.fidelity import format_fidelity, summarise_fidelity
+            from kittishape.metrics.fidelity import format_fidelity, summarise_fidelity
 
             click.echo(format_fidelity(summarise_fidelity(
                 {method: pd.concat(fids, ignore_index=True)})))
@@ -248,9 +248,9 @@ def consistency(run_dirs, seq, save) -> None:
     """
     import pandas as pd
 
-    from kittishape.consistency import consistency_table, format_summary, summarise
-    from kittishape.fidelity import fidelity_table, format_fidelity, summarise_fidelity
     from kittishape.formats.atomic import atomic_write_text
+    from kittishape.metrics.consistency import consistency_table, format_summary, summarise
+    from kittishape.metrics.fidelity import fidelity_table, format_fidelity, summarise_fidelity
 
     tables, fids, computed = {}, {}, []
     for rd in run_dirs:
@@ -330,7 +330,7 @@ def report(run_dirs, seq, track, frame, compare, n_frames, out, overwrite, quiet
     refined boxes, per-frame points / consistency / fidelity / CD to truth), the scene at a
     frame (bird's-eye view, every completed car over the scan), or with --compare several runs
     on one track."""
-    from kittishape.report import write_report
+    from kittishape.figures.report import write_report
 
     if compare and len(run_dirs) < 2:
         raise UserError("--compare needs two or more RUN_DIRs")
@@ -448,8 +448,8 @@ def make_data(out, n_train, n_val, n_test, seed, workers, dense, quiet) -> None:
 def train(stage, data, run_dir, steps, batch_size, lr, preset, kind, error, frames, precision,
           init, device, until, rot_weight, box_slack, seed, quiet) -> None:
     """Train one stage of the temporal completion network (resumes from RUN/stageK.ckpt)."""
-    from kittishape.train import LossWeights, TrainConfig
-    from kittishape.train import train as run_train
+    from kittishape.research.train import LossWeights, TrainConfig
+    from kittishape.research.train import train as run_train
 
     slack = _slack(box_slack)
     if init is None and stage > 1:
@@ -526,8 +526,8 @@ def evaluate(data, weights, template, out, shapes, meshes, draws, frames, errors
     (per-frame CD, ablations, alignment, input counts), errors decomposed into shape,
     refined-box pose and end to end under the kitti / paper pose-error models, and refined
     boxes on real KITTI tracks against label_02."""
-    from kittishape.evaluate import EvalConfig, format_tables, write_results
-    from kittishape.evaluate import evaluate as run_eval
+    from kittishape.research.evaluate import EvalConfig, format_tables, write_results
+    from kittishape.research.evaluate import evaluate as run_eval
 
     cfg = EvalConfig(data=str(data), weights=str(weights) if weights else None,
                      template=str(template) if template else None, shapes=shapes, draws=draws,
@@ -606,7 +606,7 @@ def benchmark(weights, preset, root, seq, tracks, batches, reps, model, e2e, e2e
     import pandas as pd
     import torch
 
-    from kittishape.bench import bench_crop, bench_end_to_end, bench_model, bf16_is_fast
+    from kittishape.research.bench import bench_crop, bench_end_to_end, bench_model, bf16_is_fast
 
     def table(rows):
         return pd.DataFrame(rows).to_string(index=False, float_format=lambda v: f"{v:.2f}")
@@ -651,7 +651,7 @@ def model_info(weights, preset) -> None:
     """Print the network's config, parameter count per part and FLOPs per object."""
     import json
 
-    from kittishape.bench import model_flops
+    from kittishape.research.bench import model_flops
 
     net = _load_net(weights, preset)
     click.echo(json.dumps(net.cfg.to_dict(), indent=1))
@@ -688,13 +688,13 @@ def sim_report(real_root, real_seq, real_tracks, real_frames, object_root, sim_r
     """Realism of the simulator: points per car box vs distance, and tracker errors, for a
     simulated sequence next to real KITTI."""
     from kittishape.datasets.kitti_tracking import KittiTrackingSequence
-    from kittishape.sim.embedded import embedded_root
-    from kittishape.sim.report import (
+    from kittishape.research.sim_report import (
         box_points_object,
         box_points_sequence,
         by_distance,
         tracker_errors,
     )
+    from kittishape.sim.embedded import embedded_root
 
     sim_root = sim_root or embedded_root(sim_seq)
     tables = {f"real {real_seq:04d}": box_points_sequence(real_root, real_seq, real_frames)}
@@ -739,7 +739,7 @@ def gallery(out, count, seed) -> None:
     """Render a gallery PNG of generated cars (3/4 views, wheels dark, mirrors red)."""
     from collections import Counter
 
-    from kittishape.render import gallery_figure, save_png
+    from kittishape.figures.render import gallery_figure, save_png
     from kittishape.sim.shapes import generate_car
 
     cars = [generate_car(seed + k) for k in range(count)]

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from kittishape.consistency import format_summary, summarise
-from kittishape.pipeline import CompletionPipeline, PipelineConfig
+from kittishape.metrics.consistency import format_summary, summarise
+from kittishape.run.pipeline import CompletionPipeline, PipelineConfig
 from kittishape.sim.embedded import embedded_root
 
 

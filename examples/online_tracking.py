@@ -11,10 +11,10 @@ from __future__ import annotations
 import numpy as np
 
 from kittishape.datasets.kitti_tracking import KittiTrackingSequence
-from kittishape.frames import CropConfig, normalise_frame
 from kittishape.methods.temporal import TemporalMethod
 from kittishape.sim.embedded import embedded_root
-from kittishape.tracklets import build_tracklets
+from kittishape.tracking.frames import CropConfig, normalise_frame
+from kittishape.tracking.tracklets import build_tracklets
 
 
 def main() -> None:

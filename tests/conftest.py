@@ -43,8 +43,8 @@ def car_label(frame: int, tid: int, x: float, z: float, ry: float = 0.3,
 @pytest.fixture
 def tiny_root(tmp_path: Path, tiny_calib: Calib) -> Path:
     """A 4-frame sequence 0003: two cars (tracks 7 and 8) with points in their boxes."""
-    from kittishape.boxes import object_to_velo, transform
     from kittishape.formats.kitti import read_label_02
+    from kittishape.geometry.boxes import object_to_velo, transform
 
     base = tmp_path / "kitti" / "training"
     write_calib(base / "calib" / "0003.txt", tiny_calib)
@@ -71,8 +71,8 @@ def make_sequence(root: Path, seq: int, n_frames: int, calib: Calib, cars: int =
     """A quick synthetic KITTI sequence (no ray casting): ``cars`` cars driving past, points in
     their boxes plus clutter; label_02 and (with ``score``) tracker data_0. Car ``c`` leaves
     ``stagger * c`` frames before the end. Returns ``root``."""
-    from kittishape.boxes import object_to_velo, transform
     from kittishape.formats.kitti import read_label_02
+    from kittishape.geometry.boxes import object_to_velo, transform
 
     base = root / "training"
     name = f"{seq:04d}"

@@ -8,17 +8,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from kittishape.cli.main import cli
 
-from cli.main import cli
 from kittishape.errors import UserError
 from kittishape.formats.kitti import TrackRow
-from kittishape.frames import NormalisedFrame
 from kittishape.methods import METHODS, make_method
 from kittishape.methods.accumulate_icp import AccumulateICPMethod
 from kittishape.methods.template import TemplateMethod, load_template, save_template
 from kittishape.sim.partials import lidar_views
 from kittishape.sim.pose_error import euler_to_matrix
 from kittishape.sim.shapes import generate_car
+from kittishape.tracking.frames import NormalisedFrame
 
 
 def _frame(points_metric: np.ndarray, lwh: tuple[float, float, float], frame: int = 0

@@ -15,12 +15,12 @@ from pathlib import Path
 import pandas as pd
 import pytest
 from click.testing import CliRunner
+from kittishape.cli.main import cli
 
-from cli.main import cli
-from kittishape.batch import BatchOptions, parse_seqs, run_batch
 from kittishape.errors import UserError
-from kittishape.frames import CropConfig
-from kittishape.pipeline import PipelineConfig
+from kittishape.run.batch import BatchOptions, parse_seqs, run_batch
+from kittishape.run.pipeline import PipelineConfig
+from kittishape.tracking.frames import CropConfig
 from tests.conftest import make_sequence
 
 REPO = Path(__file__).resolve().parents[1]
@@ -161,7 +161,7 @@ def _loaded_by_complete(root: Path, out: Path, method: str, packages: tuple[str,
                         ) -> list[str]:
     """The modules of ``packages`` that ``complete -q`` of ``method`` loaded, in a fresh
     interpreter."""
-    code = ("import sys; from click.testing import CliRunner; from cli.main import cli; "
+    code = ("import sys; from click.testing import CliRunner; from kittishape.cli.main import cli; "
             f"r = CliRunner().invoke(cli, ['complete', '--seq', '3', '--root', {str(root)!r}, "
             f"'--tracks', 'gt', '--method', {method!r}, '--out', {str(out)!r}, '-q']); "
             "assert r.exit_code == 0, r.output; "
@@ -269,8 +269,8 @@ def test_failed_sequence_does_not_stop_the_others(tiny_calib, tmp_path):
 # ------------------------------------------------------------------------------ crash safety
 def _kill_when(args: list[str], ready, cwd: Path) -> None:
     """Start `kittishape complete` in a subprocess and SIGKILL it as soon as ready() holds."""
-    proc = subprocess.Popen([sys.executable, "-c", "from cli.main import main; main()", *args],
-                            cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([sys.executable, "-c", "from kittishape.cli.main import main; main()",
+                             *args], cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         t0 = time.monotonic()
         while not ready() and proc.poll() is None and time.monotonic() - t0 < 240:
@@ -303,7 +303,7 @@ def test_sigkill_then_rerun_equals_an_uninterrupted_run(tiny_calib, tmp_path):
 
 def test_lock_refuses_a_concurrent_run_and_stale_locks_are_taken(tiny_root, tmp_path):
     out = tmp_path / "o"
-    code = ("import sys, time; from kittishape.lock import RunLock; "
+    code = ("import sys, time; from kittishape.run.lock import RunLock; "
             f"l = RunLock({str(out)!r}); l.acquire(); print('locked', flush=True); "
             "time.sleep(120)")
     holder = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE,

@@ -7,11 +7,11 @@ import math
 
 import torch
 from click.testing import CliRunner
+from kittishape.cli.main import cli
 
-from cli.main import cli
-from kittishape.bench import bench_model, model_flops, time_side_by_side
 from kittishape.model.config import PRESETS
 from kittishape.model.network import TemporalCompletionNet
+from kittishape.research.bench import bench_model, model_flops, time_side_by_side
 
 
 def _tiny() -> TemporalCompletionNet:

@@ -9,11 +9,11 @@ import numpy as np
 import pandas as pd
 import pytest
 from click.testing import CliRunner
+from kittishape.cli.main import cli
 
-from cli.main import cli
-from kittishape.boxes import object_to_velo
 from kittishape.formats.kitti import read_calib, read_tracks
 from kittishape.formats.ply import read_ply
+from kittishape.geometry.boxes import object_to_velo
 from tests.conftest import AB3DMOT, TRACKING, car_label, need
 
 

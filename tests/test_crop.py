@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from kittishape.formats.kitti import read_calib, read_object_label, read_velodyne
-from kittishape.frames import CropConfig, crop_box, normalise_frame, resample
+from kittishape.tracking.frames import CropConfig, crop_box, normalise_frame, resample
 from tests.conftest import OBJECT, need
 
 

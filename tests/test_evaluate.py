@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from kittishape.cli.main import cli
 
-from cli.main import cli
-from kittishape.eval_errors import pose_errors
-from kittishape.evaluate import EvalConfig, evaluate, format_tables, write_results
 from kittishape.methods import METHODS
 from kittishape.model.config import PRESETS
 from kittishape.model.io import save_weights
 from kittishape.model.network import TemporalCompletionNet
+from kittishape.research.eval_errors import pose_errors
+from kittishape.research.evaluate import EvalConfig, evaluate, format_tables, write_results
 from kittishape.sim.pose_error import draw_disturbance
 from kittishape.sim.shapes import generate_car
 
@@ -112,8 +112,8 @@ def test_pose_errors_of_a_known_box():
 
 
 def test_real_pose_table_on_a_tiny_sequence(tiny_root: Path, tiny_weights):
-    from kittishape.eval_real import real_pose_table
     from kittishape.methods import make_method
+    from kittishape.research.eval_real import real_pose_table
 
     methods = {n: make_method(n, weights=tiny_weights) for n in ("raw", "accumulate-icp",
                                                                    "temporal")}
@@ -148,7 +148,7 @@ def test_user_errors(tmp_path: Path):
 def test_floor_only_where_the_generator_still_makes_the_stored_car(sim_data, tmp_path: Path):
     import shutil
 
-    from kittishape.eval_errors import procedural_cars
+    from kittishape.research.eval_errors import procedural_cars
 
     assert all(c.gt2 is not None for c in procedural_cars(sim_data, 2, 2))
     stale = tmp_path / "stale"

@@ -8,14 +8,14 @@ import numpy as np
 import pandas as pd
 import pytest
 from click.testing import CliRunner
+from kittishape.cli.main import cli
 
-from cli.main import cli
-from kittishape.boxes import object_to_velo, rotvec_to_matrix, transform
-from kittishape.fidelity import FUTURE, fidelity, fidelity_table
 from kittishape.formats.kitti import Calib, read_label_02, write_calib, write_velodyne
-from kittishape.frames import NormalisedFrame
+from kittishape.geometry.boxes import object_to_velo, rotvec_to_matrix, transform
 from kittishape.methods.base import Completion, CompletionMethod
-from kittishape.pipeline import CompletionPipeline, PipelineConfig
+from kittishape.metrics.fidelity import FUTURE, fidelity, fidelity_table
+from kittishape.run.pipeline import CompletionPipeline, PipelineConfig
+from kittishape.tracking.frames import NormalisedFrame
 from tests.conftest import car_label
 
 

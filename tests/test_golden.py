@@ -37,11 +37,11 @@ TOL = 1e-4  # max |Δ| of a point coordinate, normalised units
 
 
 def golden_input(n: int = 2048) -> np.ndarray:
-    """(STEPS, B, n, 3) float32: ``kittishape.bench.fixed_input`` (noisy samples of the visible
-    faces of a car-sized box, moving a little, lifted to n points by random repeats as
+    """(STEPS, B, n, 3) float32: ``kittishape.research.bench.fixed_input`` (noisy samples of the
+    visible faces of a car-sized box, moving a little, lifted to n points by random repeats as
     ``frames.resample`` does); distinct points DISTINCT for n = 2048, the same shares of n
     otherwise."""
-    from kittishape.bench import fixed_input
+    from kittishape.research.bench import fixed_input
 
     return fixed_input(n, STEPS, tuple(k * n // 2048 for k in DISTINCT))
 

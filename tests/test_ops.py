@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-import kittishape.nn_np as nn_np
+import kittishape.neighbours.search as nn_np
 import kittishape.ops.knn as knn_mod
 from kittishape.datasets.simcars import draw_disturbance
+from kittishape.native import fps_kernel, nn_kernel
 from kittishape.ops import (
     ball_query,
     chamfer_distance,
@@ -26,7 +27,7 @@ from kittishape.ops.knn import knn_indices_naive, nn_sq_dist_naive
 
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 # the kernel-vs-reference checks; a build without the kernel fails test_fps_kernel_is_built only
-FPS_KERNEL = pytest.mark.skipif(fps_mod._fps_native is None, reason="the FPS kernel is not built")
+FPS_KERNEL = pytest.mark.skipif(fps_kernel is None, reason="the FPS kernel is not built")
 
 
 def car(b: int, n: int, seed: int, dtype=torch.float32) -> torch.Tensor:
@@ -56,7 +57,7 @@ def _seed():
 def path(request, monkeypatch):
     """Run a test through the C grid kernel, the k-d tree path (also on small clouds) and the
     dense path."""
-    if request.param == "native" and nn_np._nn_native is None:
+    if request.param == "native" and nn_kernel is None:
         pytest.skip("the neighbour kernel is not built")
     monkeypatch.setattr(nn_np, "_NATIVE", request.param == "native")
     monkeypatch.setattr(knn_mod, "_DENSE_MAX", 1 << 40 if request.param == "dense" else 0)
@@ -217,7 +218,7 @@ def test_chamfer_unbatched_and_identity():
 
 
 def test_neighbour_kernel_is_built():
-    assert nn_np._nn_native is not None, "the neighbour kernel did not build (setup.py)"
+    assert nn_kernel is not None, "the neighbour kernel did not build (setup.py)"
 
 
 def test_result_tables_import_no_torch():
@@ -226,8 +227,8 @@ def test_result_tables_import_no_torch():
     import subprocess
     import sys
 
-    code = ("import sys, kittishape.nn_np, kittishape.consistency, kittishape.fidelity; "
-            "print('torch' in sys.modules)")
+    code = ("import sys, kittishape.neighbours.search, kittishape.metrics.consistency, "
+            "kittishape.metrics.fidelity; print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 
@@ -262,7 +263,7 @@ def awkward_clouds(seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
     ]
 
 
-@pytest.mark.skipif(nn_np._nn_native is None, reason="the neighbour kernel is not built")
+@pytest.mark.skipif(nn_kernel is None, reason="the neighbour kernel is not built")
 @pytest.mark.parametrize("seed", [0, 1])
 def test_neighbour_kernel_on_awkward_clouds(seed, monkeypatch):
     """The grid prunes only: on clouds that make cell sizes or bounds awkward it still gives the
@@ -287,7 +288,7 @@ def test_neighbour_kernel_on_awkward_clouds(seed, monkeypatch):
             assert np.array_equal(idx, t_idx) and np.array_equal(key, t_key)
 
 
-@pytest.mark.skipif(nn_np._nn_native is None, reason="the neighbour kernel is not built")
+@pytest.mark.skipif(nn_kernel is None, reason="the neighbour kernel is not built")
 def test_neighbour_kernel_threads_change_nothing():
     x = torch.cat([car(5, 700, 30), lifted(car(3, 700, 31), 90, 4)]).double().numpy()
     one = nn_np.knn_np(x, x, 9, workers=1)
@@ -300,7 +301,7 @@ def test_neighbour_kernel_threads_change_nothing():
 
 # ---------------------------------------------------------------- the k = 1 kernel (nn_sq, chamfer)
 
-NN1 = pytest.mark.skipif(not nn_np._K1, reason="the neighbour kernel is not built")
+NN1 = pytest.mark.skipif(nn_kernel is None, reason="the neighbour kernel is not built")
 
 
 def brute_nn_sq(q: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -372,7 +373,7 @@ def test_chamfer_kernel_equals_brute_force(name):
     want_ab, want_ba = brute_nn_sq(a, b), brute_nn_sq(b, a)
     ab, ba = np.empty(len(a)), np.empty(len(b))
     for workers in (1, 2):
-        nn_np._nn_native.chamfer(np.ascontiguousarray(a), np.ascontiguousarray(b), len(a),
+        nn_kernel.chamfer(np.ascontiguousarray(a), np.ascontiguousarray(b), len(a),
                                  len(b), workers, ab, ba)
         assert np.array_equal(ab, want_ab) and np.array_equal(ba, want_ba)
         assert chamfer_np(a, b, workers=workers) == float(want_ab.mean()) + float(want_ba.mean())
@@ -416,11 +417,11 @@ def test_chamfer_np_native_and_fallback_agree(monkeypatch):
 def test_nn_sq_kernel_arguments():
     x = np.zeros((4, 3))
     with pytest.raises(ValueError, match="buffer sizes"):
-        nn_np._nn_native.nn_sq(x, x, 5, 4, np.empty(5))
+        nn_kernel.nn_sq(x, x, 5, 4, np.empty(5))
     with pytest.raises(ValueError, match="need m >= 1"):
-        nn_np._nn_native.nn_sq(x, x[:0], 4, 0, np.empty(4))
+        nn_kernel.nn_sq(x, x[:0], 4, 0, np.empty(4))
     with pytest.raises(ValueError, match="need n, m >= 1"):
-        nn_np._nn_native.chamfer(x[:0], x, 0, 4, 1, np.empty(0), np.empty(4))
+        nn_kernel.chamfer(x[:0], x, 0, 4, 1, np.empty(0), np.empty(4))
     assert nn_np.nn_sq_np(np.zeros((0, 3)), x).shape == (0,)
     assert np.isnan(nn_np.nn_sq_np(x, np.zeros((0, 3)))).all()
     with pytest.raises(ValueError, match="finite"):
@@ -500,10 +501,10 @@ def test_within_xy_kernel_arguments():
         pytest.skip("the neighbour kernel is not built")
     pts = np.zeros((4, 3), np.float32)
     with pytest.raises(ValueError, match="buffer sizes"):
-        nn_np._nn_native.near_xy(pts, 5, 3, np.zeros((1, 2)), np.ones(1), 1,
+        nn_kernel.near_xy(pts, 5, 3, np.zeros((1, 2)), np.ones(1), 1,
                                  np.empty(1, np.int64))
     with pytest.raises(ValueError, match="stride"):
-        nn_np._nn_native.near_xy(pts, 4, 1, np.zeros((1, 2)), np.ones(1), 1,
+        nn_kernel.near_xy(pts, 4, 1, np.zeros((1, 2)), np.ones(1), 1,
                                  np.empty(1, np.int64))
 
 
@@ -525,7 +526,7 @@ FPS_CLOUDS = fps_clouds()
 
 
 def test_fps_kernel_is_built():
-    assert fps_mod._fps_native is not None, "the C kernel did not build (setup.py)"
+    assert fps_kernel is not None, "the C kernel did not build (setup.py)"
 
 
 @FPS_KERNEL

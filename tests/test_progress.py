@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
+from kittishape.cli.main import cli
 
-from cli.main import cli
 from kittishape import progress
 from tests.conftest import make_sequence
 

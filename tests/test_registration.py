@@ -1,4 +1,4 @@
-"""Pose refinement by ICP onto a completed shape (kittishape.registration)."""
+"""Pose refinement by ICP onto a completed shape (kittishape.methods.registration)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from kittishape import registration
-from kittishape.registration import PoseRefineConfig, refine_pose, refine_poses, tilt_deg
+from kittishape.methods import registration
+from kittishape.methods.registration import PoseRefineConfig, refine_pose, refine_poses, tilt_deg
 from kittishape.sim.pose_error import euler_to_matrix
 from kittishape.sim.shapes import generate_car, ground_truth_points
 
@@ -87,7 +87,7 @@ def test_large_corrections_are_refused(car) -> None:
 
 needs_native = pytest.mark.skipif(
     not registration._NATIVE,
-    reason="kittishape._nn_native.icp not built (python setup.py build_ext --inplace)")
+    reason="kittishape.native._nn.icp not built (python setup.py build_ext --inplace)")
 
 
 def _perturbed(car, seed: int, upright: bool, n: int | None = None
@@ -178,7 +178,7 @@ def test_refine_poses_equals_refine_pose(car, monkeypatch, native: bool) -> None
     """Either path (the kernel, or the loop over refine_pose without it), and trimmed ICP
     (always the loop)."""
     if native and not registration._NATIVE:
-        pytest.skip("kittishape._nn_native.icp not built (python setup.py build_ext --inplace)")
+        pytest.skip("kittishape.native._nn.icp not built (python setup.py build_ext --inplace)")
     monkeypatch.setattr(registration, "_NATIVE", native)
     full, _ = car
     cases = [_perturbed(car, 20 + i, i < 2) for i in range(4)]
@@ -203,9 +203,9 @@ def test_pose_refinement_moves_the_pose_and_keeps_the_observation_in_place() -> 
     the refiner's small offset)."""
     import torch
 
-    from kittishape.bench import fixed_input
-    from kittishape.evaluate import eval_method
     from kittishape.model.network import TrackState, typical_box
+    from kittishape.research.bench import fixed_input
+    from kittishape.research.evaluate import eval_method
 
     plain, icp = eval_method("temporal:noicp"), eval_method("temporal")
     assert icp.pose_refine and icp.config()["pose_refine"] and not plain.pose_refine

@@ -9,9 +9,9 @@ import numpy as np
 import pandas as pd
 import pytest
 from click.testing import CliRunner
+from kittishape.cli.main import cli
 
-from cli.main import cli
-from kittishape.report import compare_figure_size, scene_figure_size, track_figure_size
+from kittishape.figures.report import compare_figure_size, scene_figure_size, track_figure_size
 
 
 def _cli(*args) -> tuple[int, str]:
@@ -110,7 +110,7 @@ def test_gallery_png(tmp_path: Path):
 
 
 def test_evaluation_plot(tmp_path: Path):
-    from kittishape.evaluate import write_results
+    from kittishape.research.evaluate import write_results
 
     idx = pd.MultiIndex.from_tuples([("temporal", "disturbed"), ("raw", "disturbed")],
                                     names=["method", "input"])

@@ -6,7 +6,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from kittishape.boxes import transform
+from kittishape.geometry.boxes import transform
 from kittishape.sim.lidar import LidarModel, RayScene
 from kittishape.sim.scene import pose_matrix
 from kittishape.sim.shapes import (
@@ -119,8 +119,8 @@ def test_scan_has_kitti_ring_structure(tmp_path):
 def test_simulated_sequence_parses_and_completes(tmp_path):
     import pandas as pd
     from click.testing import CliRunner
+    from kittishape.cli.main import cli
 
-    from cli.main import cli
     from kittishape.datasets.kitti_tracking import KittiTrackingSequence
     from kittishape.formats.kitti import read_calib
 
@@ -134,7 +134,7 @@ def test_simulated_sequence_parses_and_completes(tmp_path):
     trk = seq.tracks(None)
     assert gt and trk and all(r.score < np.inf for r in trk)
     # labels put the box where the car's points are: crop of a GT box is not empty
-    from kittishape.frames import CropConfig, crop_box
+    from kittishape.tracking.frames import CropConfig, crop_box
 
     near = min(gt, key=lambda r: r.z)
     obj, _, _ = crop_box(seq.scan(near.frame)[:, :3], near, seq.calib, CropConfig())

@@ -12,14 +12,14 @@ import numpy as np
 import pandas as pd
 import pytest
 from click.testing import CliRunner
+from kittishape.cli.main import cli
 
-import kittishape.nn_np as nn_np
-from cli.main import cli
-from kittishape.consistency import consistency_table
-from kittishape.fidelity import fidelity_table
+import kittishape.neighbours.search as nn_np
 from kittishape.formats.kitti import TrackRow
-from kittishape.frames import CropConfig, ScanIndex, crop_box, crop_boxes, normalise_frame
-from kittishape.pipeline import CompletionPipeline
+from kittishape.metrics.consistency import consistency_table
+from kittishape.metrics.fidelity import fidelity_table
+from kittishape.run.pipeline import CompletionPipeline
+from kittishape.tracking.frames import CropConfig, ScanIndex, crop_box, crop_boxes, normalise_frame
 from tests.conftest import make_sequence
 
 

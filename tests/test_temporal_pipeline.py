@@ -10,11 +10,11 @@ import pandas as pd
 import pytest
 import torch
 from click.testing import CliRunner
+from kittishape.cli.main import cli
 
-from cli.main import cli
-from kittishape.boxes import box_to_rect_pose, matrix_to_rotvec, rotvec_to_matrix
 from kittishape.formats.kitti import read_calib
 from kittishape.formats.ply import read_ply
+from kittishape.geometry.boxes import box_to_rect_pose, matrix_to_rotvec, rotvec_to_matrix
 from kittishape.model.config import ModelConfig
 from kittishape.model.io import save_weights
 from kittishape.model.network import TemporalCompletionNet

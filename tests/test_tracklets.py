@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from kittishape.formats.kitti import TrackRow
-from kittishape.tracklets import build_tracklets
+from kittishape.tracking.tracklets import build_tracklets
 
 
 def _row(frame: int, tid: int, typ: str = "Car", score: float = 5.0) -> TrackRow:

@@ -109,7 +109,7 @@ def _losses(path) -> dict[int, float]:
 
 def test_training_resumes_exactly(tmp_path):
     from kittishape.datasets.simcars import write_split
-    from kittishape.train import TrainConfig, train
+    from kittishape.research.train import TrainConfig, train
 
     data = tmp_path / "data"
     write_split(data, "train", 4)

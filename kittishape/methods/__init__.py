@@ -74,7 +74,7 @@ METHODS: dict[str, Callable[[MethodOptions], CompletionMethod]] = {
 
 # evaluate's method suffixes (NAME:VARIANT): offline = two passes, scored on the second, as
 # `complete --offline`; align2 = the network's T-Nets applied twice; noicp = the network's
-# alignment as it is, without the pose refinement (kittishape.registration) complete applies
+# alignment as it is, without the pose refinement (kittishape.methods.registration) complete applies
 VARIANTS = ("offline", "align2", "noicp")
 
 

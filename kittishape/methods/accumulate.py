@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from kittishape.frames import NormalisedFrame, resample
 from kittishape.methods.base import Completion, CompletionMethod
+from kittishape.tracking.frames import NormalisedFrame, resample
 
 
 @dataclass

@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from kittishape.frames import NormalisedFrame, resample
 from kittishape.methods.base import Completion, CompletionMethod
+from kittishape.tracking.frames import NormalisedFrame, resample
 
 
 @dataclass(frozen=True)

@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from kittishape.boxes import undo_alignment
-from kittishape.frames import NormalisedFrame
+from kittishape.geometry.boxes import undo_alignment
+from kittishape.tracking.frames import NormalisedFrame
 
 
 @dataclass

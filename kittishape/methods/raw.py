@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from kittishape.frames import NormalisedFrame
 from kittishape.methods.base import Completion, CompletionMethod
+from kittishape.tracking.frames import NormalisedFrame
 
 
 class RawMethod(CompletionMethod):

@@ -23,8 +23,8 @@ import numpy as np
 import torch
 
 from kittishape.errors import UserError
-from kittishape.frames import NormalisedFrame, resample
 from kittishape.methods.base import Completion, CompletionMethod
+from kittishape.tracking.frames import NormalisedFrame, resample
 
 TEMPLATE_NAME = "template.npz"
 FORMAT = "kittishape-template-v1"

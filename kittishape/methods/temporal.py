@@ -9,9 +9,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from kittishape.frames import NormalisedFrame
 from kittishape.methods.base import Completion, CompletionMethod
 from kittishape.model.network import TemporalCompletionNet, TrackState
+from kittishape.tracking.frames import NormalisedFrame
 
 WEIGHTS_NAME = "temporal_cpu512.safetensors"
 
@@ -34,7 +34,7 @@ class TemporalMethod(CompletionMethod):
         offline: two passes over each tracklet; in the second every frame starts from the
             tracklet's final memory (its whole past and future) instead of its running memory.
         pose_refine: refine each alignment by ICP of the input onto the decoder's coarse
-            completion (:mod:`kittishape.registration`); the shapes are unchanged.
+            completion (:mod:`kittishape.methods.registration`); the shapes are unchanged.
         pad_to: run every batch at this many rows (dummy rows discarded). Matrix products round
             differently at different row counts, so without it a tracklet's output would depend
             in its last bits on how many tracklets happen to share its batch (and a resumed run,
@@ -126,7 +126,7 @@ class TemporalMethod(CompletionMethod):
         rot = out.rotation.double().cpu().numpy()
         tr = out.translation.double().cpu().numpy()
         if self.pose_refine:
-            from kittishape.registration import refine_poses
+            from kittishape.methods.registration import refine_poses
 
             if sources is None:  # the lifted input repeats points: ICP needs each once
                 sources = [np.unique(s, axis=0) for s in x[:b].float().cpu().numpy()]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from kittishape.nn_np import knn_np
+from kittishape.neighbours.search import knn_np
 from kittishape.ops.knn import _check_clouds, _knn_dense, _np64, _use_tree, _workers
 
 

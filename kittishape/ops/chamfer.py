@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from kittishape.nn_np import chamfer_np
+from kittishape.neighbours.search import chamfer_np
 from kittishape.ops.knn import _check_clouds, _gathered_sq_dist, _knn, nn_sq_dist_naive
 
 __all__ = ["chamfer_distance", "chamfer_distance_naive", "chamfer_np"]

@@ -1,6 +1,6 @@
 """Furthest point sampling.
 
-Three implementations, one result: a C kernel on the CPU (``_fps_native.c``, built by
+Three implementations, one result: a C kernel on the CPU (``native/fps.c``, built by
 ``setup.py``), the NumPy loop it replaced (the reference, and the fallback where the kernel was
 not built) and a torch loop for other devices. All three compute ``d = (dx² + dy²) + dz²`` in
 float32 and take the **first** maximum of the running minimum distance (NumPy's and torch's
@@ -19,10 +19,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-try:
-    from kittishape.ops import _fps_native
-except ImportError:  # built without a C compiler: the NumPy loop gives the same indices
-    _fps_native = None
+from kittishape.native import fps_kernel as _fps_native  # None: the NumPy loop, same indices
 
 
 def furthest_point_sample(points: torch.Tensor, k: int, start: int = 0) -> torch.Tensor:

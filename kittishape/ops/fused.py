@@ -3,7 +3,7 @@
 The network's per-point MLPs are ``Linear → LayerNorm → ReLU``; in plain torch each layer costs
 the matrix product plus four memory passes (addmm's copy of the broadcast bias, LayerNorm's
 read and write, ReLU's), and a max-pool after the last layer reads the whole activation once
-more. Here the product stays with torch (``torch.mm``, BLAS) and ``_fused_native.c`` does the
+more. Here the product stays with torch (``torch.mm``, BLAS) and ``native/fused.c`` does the
 rest in one pass per row, in place or straight into the pooled output; the refiner's first local
 feature layer (a ``Linear(3, C)`` of grouped relative coordinates) never materialises the
 groups at all. Rows are independent, so a row's result does not depend on its batch-mates.
@@ -27,10 +27,7 @@ import threading
 import torch
 from torch import nn
 
-try:
-    from kittishape.ops import _fused_native
-except ImportError:  # built without a C compiler: the plain torch layers
-    _fused_native = None
+from kittishape.native import fused_kernel as _fused_native  # None: the plain torch layers
 
 _ENABLED = _fused_native is not None and os.environ.get("KITTISHAPE_FUSED", "1") != "0"
 _PAR_MIN = 1 << 16  # row values from which the kernel splits rows over the torch thread count

@@ -11,7 +11,7 @@ inputs repeat points) are exact ties, so the copy with the smaller index comes f
 
 **Paths** (all give the same indices, by construction and by ``tests/test_ops.py``):
 
-- CPU, with the C kernel built (``_nn_native.c``, see :mod:`kittishape.nn_np`): a uniform
+- CPU, with the C kernel built (``native/nn.c``, see :mod:`kittishape.neighbours.search`): a uniform
   grid per reference cloud, every size; the clouds of a batch are split over the torch thread
   count.
 - CPU without the kernel, large clouds: scipy's ``cKDTree`` per cloud finds ``k + 4`` candidates
@@ -29,8 +29,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from kittishape import nn_np
-from kittishape.nn_np import _CHUNK, _keys_np, _knn_tree, knn_np  # noqa: F401 (re-exported)
+from kittishape.neighbours import search as nn_np
+from kittishape.neighbours.search import _CHUNK, _keys_np, _knn_tree, knn_np  # noqa: F401 (re-exported)
 
 _DENSE_MAX = 1 << 13  # B · N · M up to which the dense pass beats the trees on the CPU
 

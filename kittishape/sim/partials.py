@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from kittishape.boxes import transform
+from kittishape.geometry.boxes import transform
 from kittishape.sim.lidar import LidarModel, RayScene
 from kittishape.sim.scene import pose_matrix
 from kittishape.sim.shapes import CarMesh

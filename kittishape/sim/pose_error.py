@@ -21,28 +21,22 @@ truncated crops the pipeline produces.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from kittishape.geometry.rotations import (  # noqa: F401  (re-exported: the error models' vocabulary)
+    euler_to_matrix,
+    rotation_angle,
+    wrap_angle,
+    yaw_of,
+)
 from kittishape.sim.tracker import TrackerNoise
 
 ERROR_MODELS = ("none", "kitti", "paper")
 MIX = {"none": 0.2, "kitti": 0.4, "paper": 0.4}  # the training mixture (see docs/design.md)
 MAX_ROT_DEG = 20.0
 MAX_TRANS = 0.1
-
-
-def euler_to_matrix(angles: np.ndarray) -> np.ndarray:
-    """(..., 3) rotations about x, y, z (radians) → (..., 3, 3) R = Rz · Ry · Rx."""
-    a, b, c = angles[..., 0], angles[..., 1], angles[..., 2]
-    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
-    one, zero = np.ones_like(a), np.zeros_like(a)
-    rx = np.stack([one, zero, zero, zero, ca, -sa, zero, sa, ca], -1).reshape(*a.shape, 3, 3)
-    ry = np.stack([cb, zero, sb, zero, one, zero, -sb, zero, cb], -1).reshape(*a.shape, 3, 3)
-    rz = np.stack([cc, -sc, zero, sc, cc, zero, zero, zero, one], -1).reshape(*a.shape, 3, 3)
-    return rz @ ry @ rx
 
 
 def draw_disturbance(rng: np.random.Generator, n: int, max_deg: float = MAX_ROT_DEG,
@@ -57,7 +51,8 @@ def draw_disturbance(rng: np.random.Generator, n: int, max_deg: float = MAX_ROT_
 
 @dataclass(frozen=True)
 class CropSpec:
-    """How the pipeline cuts a box out of a scan (metres; :class:`kittishape.frames.CropConfig`)."""
+    """How the pipeline cuts a box out of a scan (metres;
+    :class:`kittishape.tracking.frames.CropConfig`)."""
 
     margin: float = 0.1
     ground: float = 0.1
@@ -98,7 +93,7 @@ def _rz(yaw: np.ndarray) -> np.ndarray:
 
 
 def _resample_idx(k: int, n: int, rng: np.random.Generator) -> np.ndarray:
-    # kittishape.frames.resample's rule, on indices (so partial and aligned stay paired)
+    # kittishape.tracking.frames.resample's rule, on indices (so partial and aligned stay paired)
     if k >= n:
         return rng.choice(k, n, replace=False)
     return np.concatenate([np.arange(k), rng.choice(k, n - k, replace=True)])
@@ -183,19 +178,3 @@ def pick_model(model: str, rng: np.random.Generator) -> str:
         return model
     names = list(MIX)
     return names[int(rng.choice(len(names), p=[MIX[n] for n in names]))]
-
-
-def yaw_of(rot: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) → (...,) the heading (rotation about z) of R's x axis, radians."""
-    return np.arctan2(rot[..., 1, 0], rot[..., 0, 0])
-
-
-def rotation_angle(rot: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) → (...,) the full rotation angle, radians."""
-    tr = np.trace(rot, axis1=-2, axis2=-1)
-    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
-
-
-def wrap_angle(a: np.ndarray | float) -> np.ndarray:
-    """Angles wrapped to [−π, π)."""
-    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi

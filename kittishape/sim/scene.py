@@ -117,7 +117,7 @@ def render_frame(scene: Scene, frame: int, lidar: LidarModel, rng: np.random.Gen
         scan (N, 4) float32; points hitting each actor {track_id: count}; and each actor's
         (4, 4) object → velodyne pose.
     """
-    from kittishape.boxes import transform
+    from kittishape.geometry.boxes import transform
     from kittishape.sim.shapes import _box
 
     rs = RayScene()

@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from kittishape.boxes import box_corners, rect_pose_to_box, transform
 from kittishape.formats.atomic import atomic_write_bytes, atomic_write_text
 from kittishape.formats.kitti import Calib, TrackRow, format_track_line, write_calib, write_velodyne
+from kittishape.geometry.boxes import box_corners, rect_pose_to_box, transform
 from kittishape.sim.lidar import LidarModel
 from kittishape.sim.scene import make_scene, render_frame
 from kittishape.sim.shapes import ground_truth_points

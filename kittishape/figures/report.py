@@ -28,13 +28,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from kittishape.boxes import object_to_velo, transform
-from kittishape.consistency import consistency_table
 from kittishape.errors import UserError
-from kittishape.fidelity import alignment_of, fidelity_table, obs_name, read_frames
+from kittishape.figures.render import DPI, new_figure
 from kittishape.formats.kitti import TrackRow
 from kittishape.formats.ply import read_ply
-from kittishape.render import DPI, new_figure
+from kittishape.geometry.boxes import object_to_velo, transform
+from kittishape.metrics.consistency import consistency_table
+from kittishape.metrics.fidelity import alignment_of, fidelity_table, obs_name, read_frames
 
 # colours used in every figure
 OBSERVED = "crimson"
@@ -161,7 +161,7 @@ class RunData:
     @staticmethod
     def aligned(obs: np.ndarray, row) -> np.ndarray:
         """Tracker normalised frame → canonical: R · q + t (the method's alignment)."""
-        from kittishape.boxes import rotvec_to_matrix
+        from kittishape.geometry.boxes import rotvec_to_matrix
 
         rv, t = alignment_of(row)
         return obs @ rotvec_to_matrix(rv).T + t
@@ -603,7 +603,7 @@ def write_report(seq_dirs: list[Path], track: str | None = None, frame: int | No
     Returns:
         The PNG's path, what it shows (one line) and the notes gathered on the way.
     """
-    from kittishape.render import save_png
+    from kittishape.figures.render import save_png
 
     runs = [RunData(sd) for sd in seq_dirs]
     labels: dict[str, int] = {}

@@ -118,7 +118,7 @@ def precision_cost(net: TemporalCompletionNet, dtype: torch.dtype) -> tuple[floa
     tracklets of the fixed input (:func:`fixed_input`): the max |Δ| of an output coordinate
     (point by point, normalised frame) and the mean Chamfer distance ×10⁴ between the two
     outputs (which ignores the order of the points: FPS on rounded inputs may pick others)."""
-    from kittishape.nn_np import chamfer_np
+    from kittishape.neighbours.search import chamfer_np
 
     ref = _outputs(net, torch.float32)
     got = _outputs(_as_precision(net, dtype), dtype)
@@ -200,9 +200,9 @@ def bench_crop(root: Path, seq: int, tracks: Path, frames: int = 30) -> dict:
     """Reading + cropping time per scan for every confident track box of a sequence (a frame's
     boxes together, as the pipeline crops)."""
     from kittishape.datasets.kitti_tracking import KittiTrackingSequence
-    from kittishape.frames import CropConfig, crop_boxes, normalise_crop
-    from kittishape.pipeline import AB3DMOT_CAR_THRESHOLD
-    from kittishape.tracklets import build_tracklets
+    from kittishape.run.pipeline import AB3DMOT_CAR_THRESHOLD
+    from kittishape.tracking.frames import CropConfig, crop_boxes, normalise_crop
+    from kittishape.tracking.tracklets import build_tracklets
 
     s = KittiTrackingSequence(root, "training", seq)
     tls = build_tracklets(s.tracks(tracks), min_score=AB3DMOT_CAR_THRESHOLD)
@@ -245,7 +245,7 @@ def _peak():  # VmHWM: this process's own peak (ru_maxrss would count the parent
 
 atexit.register(_peak)
 sys.argv[0] = "kittishape"
-from cli.main import main
+from kittishape.cli.main import main
 main()
 """
 

@@ -6,7 +6,7 @@ reference; equal keys go to the smaller index.
 
 Two implementations, one result:
 
-- ``_nn_native.c`` (built by ``setup.py``): a uniform grid per reference cloud; each query visits
+- ``native/nn.c`` (built by ``setup.py``): a uniform grid per reference cloud; each query visits
   the cells overlapping a cube around it, growing the cube until no unvisited point can precede or
   tie the k-th key. Exact by construction (keys in float64 by the rule, the grid only prunes,
   with a margin far above the rounding of the cell assignment). About 1.5 ms for the
@@ -28,17 +28,12 @@ from __future__ import annotations
 
 import numpy as np
 
-try:
-    from kittishape import _nn_native
-except ImportError:  # built without a C compiler: the cKDTree path gives the same indices
-    _nn_native = None
+from kittishape.native import nn_kernel as _nn_native  # None: the cKDTree path, same indices
 
 _MARGIN = 4  # candidates beyond k (1 for k = 1): absorb ties at the k-th key without a redo
 _CHUNK = 1 << 22  # float64 entries of one dense block (32 MiB): bounds the reference's memory
 _TREE_EPS = 1e-9  # relative slack between cKDTree's own float64 distances and the keys
 _NATIVE = _nn_native is not None  # tests switch the kernel off to check the fallback
-# the kernel's k = 1 path (a stale build without it: the grid's knn with k = 1, the same keys)
-_K1 = _nn_native is not None and hasattr(_nn_native, "chamfer")
 
 
 def _tree(points: np.ndarray):
@@ -96,7 +91,7 @@ def nn_sq_np(query: np.ndarray, ref: np.ndarray) -> np.ndarray:
     r = np.ascontiguousarray(ref, np.float64).reshape(-1, 3)
     if len(q) == 0 or len(r) == 0:
         return np.full(len(q), np.nan)
-    if _NATIVE and _K1:  # the kernel's k = 1 path: the same keys (it refuses non-finite points)
+    if _NATIVE:  # the kernel's k = 1 path: the same keys (it refuses non-finite points)
         out = np.empty(len(q), np.float64)
         _nn_native.nn_sq(q, r, len(q), len(r), out)
         return out
@@ -121,7 +116,7 @@ def chamfer_np(a: np.ndarray, b: np.ndarray, workers: int = 1) -> float:
     for name, x in (("a", a), ("b", b)):
         if x.ndim != 2 or x.shape[1] != 3 or len(x) == 0:
             raise ValueError(f"chamfer_np: {name} must be (N, 3) with N ≥ 1, got {x.shape}")
-    if not (_NATIVE and _K1):
+    if not _NATIVE:
         return float(nn_sq_np(a, b).mean()) + float(nn_sq_np(b, a).mean())
     ab = np.empty(len(a), np.float64)  # (the kernel refuses non-finite points)
     ba = np.empty(len(b), np.float64)
@@ -144,7 +139,7 @@ class Cloud:
     def __init__(self, points: np.ndarray) -> None:
         self.points = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
         self.tree = None
-        if _NATIVE and hasattr(_nn_native, "cloud") and len(self.points):
+        if _NATIVE and len(self.points):
             self.tree = _nn_native.cloud(self.points, len(self.points))
 
     def __len__(self) -> int:
@@ -168,8 +163,8 @@ def chamfer_clouds(a: Cloud, b: Cloud) -> float:
 
 
 def native_within_xy() -> bool:
-    """Whether :func:`within_xy` has its native kernel (a stale build may lack it)."""
-    return _NATIVE and hasattr(_nn_native, "near_xy")
+    """Whether :func:`within_xy` runs its native kernel (built, and not switched off)."""
+    return _NATIVE
 
 
 def within_xy(points: np.ndarray, centres: np.ndarray, reach2: np.ndarray) -> list[np.ndarray]:

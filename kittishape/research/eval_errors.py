@@ -33,7 +33,6 @@ import pandas as pd
 import torch
 
 from kittishape.formats.kitti import TrackRow
-from kittishape.frames import NormalisedFrame
 from kittishape.methods.base import Completion, CompletionMethod
 from kittishape.ops.chamfer import chamfer_distance
 from kittishape.sim.pose_error import (
@@ -45,6 +44,7 @@ from kittishape.sim.pose_error import (
     wrap_angle,
     yaw_of,
 )
+from kittishape.tracking.frames import NormalisedFrame
 
 TRACKER = "tracker"
 TRUE_SHAPE = "true-shape@tracker"

@@ -31,14 +31,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from kittishape.sim.pose_error import rotation_angle, yaw_of
+from kittishape.geometry.rotations import rotation_angle, yaw_of
+from kittishape.native import nn_kernel as _nn_native  # None: refine_poses loops in NumPy
 
-try:
-    from kittishape import _nn_native
-except ImportError:  # built without a C compiler: refine_poses loops over refine_pose
-    _nn_native = None
-
-_NATIVE = _nn_native is not None and hasattr(_nn_native, "icp")  # tests switch it off
+_NATIVE = _nn_native is not None  # tests switch it off
 
 
 @dataclass(frozen=True)

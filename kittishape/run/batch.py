@@ -2,7 +2,7 @@
 
 :func:`run_batch` is what ``kittishape complete`` runs, for one sequence or fifty:
 
-1. take the results folder's lock (:mod:`kittishape.lock`) and load the method once;
+1. take the results folder's lock (:mod:`kittishape.run.lock`) and load the method once;
 2. :func:`_plan`: per sequence, read calib and tracks, check / write ``config.json`` and cut the
    tracklets into *groups* of about ``group_frames`` box-frames (a long sequence becomes several
    units of work; a short one is one). A sequence whose calib or tracks cannot be read fails
@@ -36,7 +36,7 @@ import numpy as np
 from kittishape.errors import NoTracksError, UserError
 from kittishape.formats.table import read_rows, to_csv
 from kittishape.methods import CompletionMethod
-from kittishape.pipeline import (
+from kittishape.run.pipeline import (
     CompletionPipeline,
     PipelineConfig,
     RunSummary,
@@ -46,7 +46,7 @@ from kittishape.pipeline import (
     print_message,
     resolve_weights,
 )
-from kittishape.tracklets import Tracklet
+from kittishape.tracking.tracklets import Tracklet
 
 EMBEDDED_DEFAULT_SEQS = (17,)  # what ``--seq all`` means with no KITTI root
 SUMMARY_COLUMNS = ["seq", "status", "tracklets", "frames", "ok", "too_few_points", "no_scan",
@@ -242,7 +242,7 @@ def run_batch(base: PipelineConfig, seqs: list[int], opts: BatchOptions,
         UserError: for problems with the run as a whole (results folder, lock, weights,
             options, no tracks in any sequence); a sequence's own problems are outcomes.
     """
-    from kittishape.lock import RunLock
+    from kittishape.run.lock import RunLock
 
     t0 = time.perf_counter()
     out = Path(base.out)

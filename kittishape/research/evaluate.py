@@ -7,12 +7,13 @@ Tables (CD ×10⁴ in the normalised canonical frame unless said):
   (Tables V, VII), and ``temporal`` on undisturbed input;
 - ``alignment``: CD and EMD of P_align⁰ vs the ground-truth-aligned input, and of the unaligned
   input (Table VI); plus the rotation error of the T-Net in degrees, and both after the pose
-  refinement (:mod:`kittishape.registration`);
+  refinement (:mod:`kittishape.methods.registration`);
 - ``inputs``: CD at frames 1..5 for 2048 / 1024 / 512 / 256 distinct input points (Table IX);
-- ``errors_*`` (:mod:`kittishape.eval_errors`): shape CD, refined-box pose (centre, yaw,
+- ``errors_*`` (:mod:`kittishape.research.eval_errors`): shape CD, refined-box pose (centre, yaw,
   rotation) and end-to-end CD for every method, per car set (procedural test cars, real meshes)
   and pose-error model (``kitti``, ``paper``), frames 1..F;
-- ``real_pose`` (:mod:`kittishape.eval_real`): refined boxes on real KITTI tracks vs label_02.
+- ``real_pose`` (:mod:`kittishape.research.eval_real`): refined boxes on real KITTI tracks vs
+  label_02.
 
 Ablations, undisturbed input and input counts run over ``ablation_frames`` (5, as the paper's
 Tables VII and IX); the main temporal and baseline runs over ``frames`` (10, Table V).
@@ -32,7 +33,13 @@ import torch
 from kittishape import progress
 from kittishape.datasets.meshes import mesh_files
 from kittishape.datasets.simcars import SimCarsDataset
-from kittishape.eval_errors import (
+from kittishape.loss.emd import emd_corresponding
+from kittishape.methods import METHODS, VARIANTS, CompletionMethod, make_method
+from kittishape.methods.temporal import TemporalMethod
+from kittishape.model.network import TrackState
+from kittishape.ops.chamfer import chamfer_distance
+from kittishape.ops.rotation6d import rotation_angle_deg
+from kittishape.research.eval_errors import (
     METRICS,
     decomposed_tables,
     evaluate_cars,
@@ -42,14 +49,8 @@ from kittishape.eval_errors import (
     procedural_cars,
     run_online,
 )
-from kittishape.eval_real import real_pose_table
-from kittishape.frames import CropConfig
-from kittishape.loss.emd import emd_corresponding
-from kittishape.methods import METHODS, VARIANTS, CompletionMethod, make_method
-from kittishape.methods.temporal import TemporalMethod
-from kittishape.model.network import TrackState
-from kittishape.ops.chamfer import chamfer_distance
-from kittishape.ops.rotation6d import rotation_angle_deg
+from kittishape.research.eval_real import real_pose_table
+from kittishape.tracking.frames import CropConfig
 
 
 @dataclass
@@ -120,8 +121,8 @@ def _run_network(method: TemporalMethod, ds: SimCarsDataset, items: list[int], n
 
 def _icp_alignment(partial: torch.Tensor, out) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, 3, 3), (B, 3) float64: the network's alignment refined by ICP of the (B, N, 3) input
-    onto its coarse completion (:func:`kittishape.registration.refine_pose`)."""
-    from kittishape.registration import refine_poses
+    onto its coarse completion (:func:`kittishape.methods.registration.refine_pose`)."""
+    from kittishape.methods.registration import refine_poses
 
     src = [np.unique(s, axis=0) for s in partial.double().numpy()]
     rot, tr, _ = refine_poses(src, out.coarse.double().numpy(), out.rotation.double().numpy(),
@@ -192,7 +193,7 @@ def _ablation_tables(cfg: EvalConfig, method: TemporalMethod,
 
 def _error_tables(cfg: EvalConfig, methods: dict[str, CompletionMethod], n_points: int,
                   note, quiet: bool) -> dict[str, pd.DataFrame]:
-    """The decomposed errors (:mod:`kittishape.eval_errors`) of every method."""
+    """The decomposed errors (:mod:`kittishape.research.eval_errors`) of every method."""
     proc = []
     if cfg.shapes > 0:
         proc = procedural_cars(Path(cfg.data), cfg.shapes, cfg.frames, cfg.kind, note=note)
@@ -296,8 +297,8 @@ def write_results(tables: dict[str, pd.DataFrame], out: Path, cfg: EvalConfig | 
     import json
     from dataclasses import asdict
 
+    from kittishape.figures.render import line_plot, save_png
     from kittishape.formats.atomic import atomic_write_text
-    from kittishape.render import line_plot, save_png
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

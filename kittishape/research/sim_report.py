@@ -15,7 +15,7 @@ import pandas as pd
 
 from kittishape.datasets.kitti_tracking import KittiTrackingSequence
 from kittishape.formats.kitti import TrackRow, read_calib, read_object_label, read_velodyne
-from kittishape.frames import CropConfig, crop_box
+from kittishape.tracking.frames import CropConfig, crop_box
 
 BINS = [0, 10, 20, 30, 40, 50, 60, 80]
 _NO_MARGIN = CropConfig(margin=0.0, ground=0.0)

@@ -1,6 +1,6 @@
 """Refined boxes on real KITTI tracks against ``label_02``: does a method beat the tracker's pose?
 
-Each method runs through :class:`kittishape.pipeline.CompletionPipeline` (the ``complete``
+Each method runs through :class:`kittishape.run.pipeline.CompletionPipeline` (the ``complete``
 command's code, default settings: AB3DMOT's Car score filter, crops, gaps) into a temporary
 folder. Every completed frame (status ``ok``) is matched to the ``label_02`` Car box of the same
 frame whose centre is nearest the *tracker* box's, within ``max_dist`` metres; matching by the
@@ -78,8 +78,8 @@ def real_pose_table(root: Path, tracks: str, methods: dict[str, CompletionMethod
         n_points: points per cropped frame (the network's input size).
     """
     from kittishape.datasets.kitti_tracking import KittiTrackingSequence
-    from kittishape.frames import CropConfig
-    from kittishape.pipeline import CompletionPipeline, PipelineConfig
+    from kittishape.run.pipeline import CompletionPipeline, PipelineConfig
+    from kittishape.tracking.frames import CropConfig
 
     labels = KittiTrackingSequence(Path(root), "training", seq).tracks("gt")
     rows: dict[str, dict] = {}

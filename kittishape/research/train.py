@@ -118,7 +118,7 @@ def use_bf16(precision: str, dev: torch.device) -> bool:
         return False
     if precision == "bf16" or dev.type == "cuda":
         return True
-    from kittishape.bench import bf16_is_fast
+    from kittishape.research.bench import bf16_is_fast
 
     return bf16_is_fast()
 

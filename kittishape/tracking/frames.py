@@ -13,9 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kittishape.boxes import box_diagonal, object_to_velo, points_in_box, transform
 from kittishape.formats.kitti import Calib, TrackRow
-from kittishape.nn_np import native_within_xy, within_xy
+from kittishape.geometry.boxes import box_diagonal, object_to_velo, points_in_box, transform
+from kittishape.neighbours.search import native_within_xy, within_xy
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ Results layout (``OUT/SSSS/``)::
     run.json               counts and timings of the last run
     frames.csv             one row per track and frame: status, input points, boxes, files
     consistency.csv        CD between consecutive outputs, groups of 5 (the paper's Table I)
-    fidelity.csv           per completed frame: fidelity and future fidelity (kittishape.fidelity)
+    fidelity.csv           per completed frame: fidelity, future fidelity (kittishape.metrics)
     refined_tracks.txt     the refined boxes, AB3DMOT data_0 layout
                            (frames.csv also holds the predicted alignment: align_r* is the
                            rotation vector [rad], align_t* the translation [normalised units],
@@ -20,8 +20,8 @@ Results layout (``OUT/SSSS/``)::
 Tracklets are streamed frame by frame in sequence order; at each frame the boxes of all live
 tracklets are cropped from one scan read and completed in batches of ``batch_size``.
 
-:meth:`CompletionPipeline.run` is four steps, which a batch run (``kittishape.batch``) also calls
-one by one, in other processes: :meth:`~CompletionPipeline.prepare` (tracks, method, output
+:meth:`CompletionPipeline.run` is four steps, which a batch run (``kittishape.run.batch``) also
+calls one by one, in other processes: :meth:`~CompletionPipeline.prepare` (tracks, method, output
 folder, what is left to do), :meth:`~CompletionPipeline.stream` (some or all of the pending
 tracklets), :meth:`~CompletionPipeline.finish` (tables from every ``track.json``, ``run.json``).
 
@@ -49,19 +49,19 @@ from typing import Any
 import numpy as np
 
 from kittishape import progress
-from kittishape.boxes import matrix_to_rotvec, rect_pose_to_box
-from kittishape.consistency import StreamConsistency
 from kittishape.datasets.kitti_tracking import KittiTrackingSequence
 from kittishape.errors import BadScanError, NoTracksError, UserError
-from kittishape.fidelity import StreamFidelity
 from kittishape.formats.atomic import atomic_write_text, remove_stale_temps
 from kittishape.formats.kitti import TrackRow, format_track_line, read_text
 from kittishape.formats.ply import write_ply
 from kittishape.formats.table import to_csv
-from kittishape.frames import CropConfig, NormalisedFrame, crop_boxes, normalise_crop
+from kittishape.geometry.boxes import matrix_to_rotvec, rect_pose_to_box
 from kittishape.methods import Completion, CompletionMethod, make_method
-from kittishape.nn_np import Cloud, chamfer_clouds
-from kittishape.tracklets import Tracklet, build_tracklets
+from kittishape.metrics.consistency import StreamConsistency
+from kittishape.metrics.fidelity import StreamFidelity
+from kittishape.neighbours.search import Cloud, chamfer_clouds
+from kittishape.tracking.frames import CropConfig, NormalisedFrame, crop_boxes, normalise_crop
+from kittishape.tracking.tracklets import Tracklet, build_tracklets
 
 FIGURE_THREADS = 2  # threads computing a stream's figures (by tracklet), with overlap
 FIGURE_BACKLOG = 512  # figure tasks that may wait before the stream waits for them
@@ -245,7 +245,7 @@ class CompletionPipeline:
     # ------------------------------------------------------------------------------ the job
     def run(self) -> RunSummary:
         """The whole job for one sequence: prepare, stream the pending tracklets, finish."""
-        from kittishape.lock import RunLock
+        from kittishape.run.lock import RunLock
 
         with RunLock(Path(self.cfg.out)) if self._lock else nullcontext() as lock:
             if lock is not None and lock.stale_owner:
@@ -684,7 +684,7 @@ class CompletionPipeline:
         tracklets' records; returns the number of frame rows. The figures come from what the
         stream kept on the records, without pandas (:mod:`kittishape.formats.table`); records
         from before that take them from the PLYs, through pandas."""
-        from kittishape import consistency, fidelity
+        from kittishape.metrics import consistency, fidelity
 
         recs: list[dict] = []
         by_tracklet: dict[str, list[dict]] = {}

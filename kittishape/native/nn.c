@@ -28,10 +28,10 @@
  * cloud(p, n) -> capsule and cloud_nn_sq(q, r, out): nn_sq on trees built once; see below.
  *
  * near_xy(scan, n, stride, centres, reach2, b, counts) -> bytes: the crop's pre-filter for all
- *   of a scan's boxes in one pass (kittishape.frames.crop_boxes); see its section below.
+ *   of a scan's boxes in one pass (kittishape.tracking.frames.crop_boxes); see its section below.
  *
  * icp(src, n_valid, tgt, b, n, m, rot, trans, upright, iterations, tol, threads):
- *   refine_pose's ICP loop for a batch (kittishape.registration.refine_poses; see the section
+ *   refine_pose's ICP loop for a batch (kittishape.methods.registration.refine_poses; see the section
  *   below). src (b, n, 3) and tgt (b, m, 3) float64, of src only the first n_valid[c] rows
  *   (b,) int64 count; rot (b, 3, 3) and trans (b, 3) float64, the start, overwritten with the
  *   result; upright (b,) int64, nonzero: rotations about z only. Objects with n_valid < 3 (or
@@ -665,7 +665,7 @@ static PyObject *knn(PyObject *self, PyObject *args)
     return ret;
 }
 
-/* ---- k = 1, keys only: nn_sq and chamfer, behind kittishape.nn_np.nn_sq_np and chamfer_np.
+/* ---- k = 1, keys only: nn_sq and chamfer, behind kittishape.neighbours.search.nn_sq_np and chamfer_np.
  * Each query's key to its nearest reference point: the minimum over the reference of
  * d2 = ((rx - qx)^2 + (ry - qy)^2) + (rz - qz)^2 in double precision, the brute-force value bit
  * for bit (a minimum does not depend on the order it is taken in; which point gives it, the tie
@@ -1291,7 +1291,7 @@ static PyObject *chamfer(PyObject *self, PyObject *args)
     return ret;
 }
 
-/* ---- clouds: one tree per cloud, built once for many queries (kittishape.nn_np.Cloud: the
+/* ---- clouds: one tree per cloud, built once for many queries (kittishape.neighbours.search.Cloud: the
  * result tables ask for each output several times). cloud(p (n, 3) f64, n) -> capsule: the tree
  * of nn_sq / chamfer (their want_rep build) and a copy of the points (for a few queries, the
  * brute-force pass of nn_sq). cloud_nn_sq(q, r, out (nq,) f64): nn_sq(q's points, r's points),
@@ -1303,7 +1303,7 @@ typedef struct {
     int64_t n;
 } Cloud;
 
-#define CLOUD_NAME "kittishape._nn_native.cloud"
+#define CLOUD_NAME "kittishape.native._nn.cloud"
 
 static void cloud_release(Cloud *c)
 {
@@ -1384,7 +1384,7 @@ static PyObject *cloud_nn_sq(PyObject *self, PyObject *args)
 }
 
 /* ---- ICP: point-to-point registration of a source onto a target, the kernel behind
- * kittishape.registration.refine_poses (keep = 1). The loop of refine_pose, exactly: per
+ * kittishape.methods.registration.refine_poses (keep = 1). The loop of refine_pose, exactly: per
  * iteration the source is moved by (r, t), each point paired with its nearest target point (by
  * the tie rule), and the rigid step (dr, dt) between the pairs composed onto the pose,
  * r = dr r, t = dr t + dt; it stops once the step moves the points less than tol (rms over the
@@ -1937,6 +1937,6 @@ static PyMethodDef methods[] = {
     {NULL, NULL, 0, NULL},
 };
 
-static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_nn_native", NULL, -1, methods};
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_nn", NULL, -1, methods};
 
-PyMODINIT_FUNC PyInit__nn_native(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__nn(void) { return PyModule_Create(&module); }

@@ -236,6 +236,6 @@ static PyMethodDef methods[] = {
     {NULL, NULL, 0, NULL},
 };
 
-static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_fps_native", NULL, -1, methods};
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_fps", NULL, -1, methods};
 
-PyMODINIT_FUNC PyInit__fps_native(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__fps(void) { return PyModule_Create(&module); }

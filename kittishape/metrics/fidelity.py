@@ -19,9 +19,9 @@ included), from the files a run writes:
   changes between t and t + 5 are taken out by the tracker's boxes. It asks whether the
   completion predicts the sides of the car seen later, which an observation alone cannot.
 
-Nearest-neighbour distances are :func:`kittishape.nn_np.nn_sq_np`'s (float64, the tie rule's
-keys; the values of :func:`kittishape.ops.knn.nn_sq_dist` without a torch import), on trees
-built once per cloud (:class:`kittishape.nn_np.Cloud`).
+Nearest-neighbour distances are :func:`kittishape.neighbours.search.nn_sq_np`'s (float64, the
+tie rule's keys; the values of :func:`kittishape.ops.knn.nn_sq_dist` without a torch import),
+on trees built once per cloud (:class:`kittishape.neighbours.search.Cloud`).
 """
 
 from __future__ import annotations
@@ -33,11 +33,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from kittishape.boxes import rotvec_to_matrix, undo_alignment
-from kittishape.consistency import kept_records, kept_table
 from kittishape.errors import UserError
 from kittishape.formats.ply import read_ply
-from kittishape.nn_np import Cloud, nn_sq_clouds
+from kittishape.geometry.boxes import rotvec_to_matrix, undo_alignment
+from kittishape.metrics.consistency import kept_records, kept_table
+from kittishape.neighbours.search import Cloud, nn_sq_clouds
 
 if TYPE_CHECKING:  # pandas is imported where a table is made (~0.25 s): the stream needs none
     import pandas as pd
@@ -232,7 +232,7 @@ def _kept_rows(kept: list[dict]) -> list[dict]:
 
 def streamed_table(records: dict[str, list[dict]]) -> list[dict] | None:
     """:func:`fidelity_table`'s rows from the figures kept on the records
-    (:func:`kittishape.consistency.kept_table`)."""
+    (:func:`kittishape.metrics.consistency.kept_table`)."""
     return kept_table(records, StreamFidelity.KEY, _kept_rows)
 
 

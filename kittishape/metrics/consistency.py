@@ -15,7 +15,7 @@ import numpy as np
 
 from kittishape.errors import UserError
 from kittishape.formats.ply import read_ply
-from kittishape.nn_np import Cloud, chamfer_clouds, chamfer_np
+from kittishape.neighbours.search import Cloud, chamfer_clouds, chamfer_np
 
 if TYPE_CHECKING:  # pandas is imported where a table is made (~0.25 s): the stream needs none
     import pandas as pd

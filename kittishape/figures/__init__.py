@@ -1,0 +1,1 @@
+"""Figures of runs (:mod:`.report`) and the drawing helpers (:mod:`.render`)."""

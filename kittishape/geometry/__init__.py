@@ -1,0 +1,1 @@
+"""Rigid geometry: KITTI boxes and their frames (:mod:`.boxes`), rotations (:mod:`.rotations`)."""

@@ -1,0 +1,1 @@
+"""Scores of finished outputs: consistency between frames, fidelity to the observations."""

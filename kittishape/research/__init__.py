@@ -1,0 +1,1 @@
+"""Research tools beside the main job: training, evaluation, benchmarks, the simulator report."""
