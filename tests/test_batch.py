@@ -19,7 +19,7 @@ from kittishape.cli.main import cli
 
 from kittishape.errors import UserError
 from kittishape.run.batch import BatchOptions, parse_seqs, run_batch
-from kittishape.run.pipeline import PipelineConfig
+from kittishape.run.config import PipelineConfig
 from kittishape.tracking.frames import CropConfig
 from tests.conftest import make_sequence
 

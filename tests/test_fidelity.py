@@ -14,7 +14,8 @@ from kittishape.formats.kitti import Calib, read_label_02, write_calib, write_ve
 from kittishape.geometry.boxes import object_to_velo, rotvec_to_matrix, transform
 from kittishape.methods.base import Completion, CompletionMethod
 from kittishape.metrics.fidelity import FUTURE, fidelity, fidelity_table
-from kittishape.run.pipeline import CompletionPipeline, PipelineConfig
+from kittishape.run.config import PipelineConfig
+from kittishape.run.pipeline import CompletionPipeline
 from kittishape.tracking.frames import NormalisedFrame
 from tests.conftest import car_label
 
@@ -85,8 +86,14 @@ class _Shifted(CompletionMethod):
 
 def _run(root: Path, out: Path, method: str = "raw", impl: CompletionMethod | None = None
          ) -> Path:
+    from unittest import mock
+
+    from kittishape.methods import METHODS
+
     cfg = PipelineConfig(seq=4, root=str(root), tracks="gt", out=str(out), method=method)
-    return CompletionPipeline(cfg, quiet=True, method=impl).run().out_dir
+    # a run's method is a registered one (its capabilities make the folder's identity)
+    with mock.patch.dict(METHODS, {"shifted": f"{__name__}:_Shifted"}):
+        return CompletionPipeline(cfg, quiet=True, method=impl).run().out_dir
 
 
 def test_raw_fidelity_zero_and_future_uses_own_box(tmp_path: Path, tiny_calib: Calib):

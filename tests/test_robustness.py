@@ -284,7 +284,7 @@ def test_read_only_output_folder_is_one_line(tiny_root, tmp_path, monkeypatch):
 
 def test_write_error_mid_run_fails_the_sequence_and_keeps_the_tables(tiny_root, tmp_path,
                                                                      monkeypatch):
-    import kittishape.run.pipeline as pipeline
+    import kittishape.run.records as pipeline
 
     lab = tiny_root / "training" / "label_02" / "0003.txt"
     lab.write_text("".join(ln for ln in lab.read_text().splitlines(keepends=True)
@@ -387,7 +387,7 @@ def _replace(cfg, **kw):
 
 
 def test_config_records_what_ran_and_guards_reruns(tiny_root, tmp_path, two_nets, monkeypatch):
-    from kittishape.run.pipeline import file_sha256
+    from kittishape.run.config import file_sha256
 
     a, b, small_input = two_nets
     out = tmp_path / "o"

@@ -62,9 +62,12 @@ def test_overlapped_stream_equals_the_serial_one(stream_root, weights, tmp_path,
                                                  io_threads, monkeypatch):
     """Helper threads for the figures, and (``io_threads``) for reading and writing too: the
     serial run's files, byte for byte."""
-    from kittishape.methods.base import CompletionMethod
+    from dataclasses import replace
 
-    monkeypatch.setattr(CompletionMethod, "io_threads", io_threads)
+    from kittishape.methods import method_class
+
+    cls = method_class(method)
+    monkeypatch.setattr(cls, "capabilities", replace(cls.capabilities, io_threads=io_threads))
     monkeypatch.setattr(CompletionPipeline, "OVERLAP", True)
     overlapped = _complete(stream_root, tmp_path / "a", method, weights)
     monkeypatch.setattr(CompletionPipeline, "OVERLAP", False)

@@ -17,7 +17,17 @@ from kittishape.formats.kitti import (
     read_oxts_poses,
     read_tracks,
     read_velodyne,
+    velodyne_dir,
 )
+
+
+def check_root(root: Path, split: str) -> None:
+    """UserError unless ``root`` is a folder holding ``split/``."""
+    root = Path(root)
+    if not root.is_dir():
+        raise UserError(f"KITTI root not found: {root}")
+    if not (root / split).is_dir():
+        raise UserError(f"no '{split}' folder under {root}")
 
 
 class KittiTrackingSequence:
@@ -32,10 +42,7 @@ class KittiTrackingSequence:
     def __init__(self, root: Path, split: str, seq: int) -> None:
         self.root, self.split, self.seq = Path(root), split, int(seq)
         self.base = self.root / split
-        if not self.root.is_dir():
-            raise UserError(f"KITTI root not found: {self.root}")
-        if not self.base.is_dir():
-            raise UserError(f"no '{split}' folder under {self.root}")
+        check_root(self.root, split)
         if not self.velodyne_dir.is_dir():
             raise UserError(f"sequence {self.name} not found: no folder {self.velodyne_dir}")
         if not self.calib_path.is_file():
@@ -47,7 +54,7 @@ class KittiTrackingSequence:
 
     @property
     def velodyne_dir(self) -> Path:
-        return self.base / "velodyne" / self.name
+        return velodyne_dir(self.root, self.split, self.seq)
 
     @property
     def calib_path(self) -> Path:
@@ -124,3 +131,9 @@ class KittiTrackingSequence:
                 or not np.isfinite(shape).all():
             raise UserError(f"{p}: ground-truth shape must be finite (N, 3) points")
         return shape
+
+
+def check_tracks(tracks: str | Path | None) -> None:
+    """UserError unless ``tracks`` (as ``--tracks``) is None, ``gt`` or an existing path."""
+    if tracks is not None and str(tracks) != "gt" and not Path(tracks).exists():
+        raise UserError(f"track file or folder not found: {tracks}")

@@ -211,3 +211,18 @@ class SimCarsDataset(torch.utils.data.Dataset):
         for k in range(0, len(order), batch_size):
             items = [self[int(i)] for i in order[k:k + batch_size]]
             yield {key: torch.stack([it[key] for it in items]) for key in items[0]}
+
+
+def write_dataset(out: Path, counts: dict[str, int], seed: int = 0, workers: int = 1,
+                  dense: bool = False, quiet: bool = False) -> int:
+    """``kittishape make-data``: every split of ``counts`` (split → shapes), one progress bar
+    per split; returns the shapes generated (existing shards are kept)."""
+    from kittishape import progress
+
+    total = 0
+    for split, n in counts.items():
+        shards = (n + SHARD - 1) // SHARD
+        with progress.bar(length=shards, label=f"{split:5s}", quiet=quiet) as bar:
+            made = write_split(out, split, n, seed, workers, dense, progress=lambda: bar.update(1))
+        total += min(made * SHARD, n)
+    return total

@@ -637,5 +637,20 @@ def write_report(seq_dirs: list[Path], track: str | None = None, frame: int | No
     return path, what, notes
 
 
+def report_dirs(run_dirs: list[Path], seq: int | None) -> list[Path]:
+    """One finished sequence folder per RUN_DIR (``report``'s arguments); a results folder
+    holding several sequences needs ``seq``."""
+    from kittishape.run.results import sequence_dirs
+
+    seq_dirs = []
+    for rd in run_dirs:
+        found = sequence_dirs(Path(rd), seq)
+        if len(found) > 1:
+            raise UserError(f"{rd} holds sequences {', '.join(p.name for p in found)}: "
+                            "pass --seq")
+        seq_dirs.append(found[0])
+    return seq_dirs
+
+
 def _safe(track: str) -> str:
     return str(track).replace("/", "_")

@@ -47,6 +47,12 @@ MAX_COORD = 1e4  # metres: a scan point or box further than 10 km is corrupt dat
 MAX_DIM = 100.0  # metres: the largest box side accepted
 
 
+def velodyne_dir(root: Path, split: str, seq: int | None = None) -> Path:
+    """``<root>/<split>/velodyne``, or with ``seq`` its ``SSSS/`` folder (KITTI's layout)."""
+    base = Path(root) / split / "velodyne"
+    return base if seq is None else base / f"{seq:04d}"
+
+
 def frame_number(path: Path) -> int | None:
     """The frame number of ``FFFFFF.bin`` / ``FFFFFF.txt``; None for any other name
     (``000001 copy.bin``, ``1e3.txt``), which the folder readers ignore."""

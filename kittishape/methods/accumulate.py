@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from kittishape.methods.base import Completion, CompletionMethod
+from kittishape.methods.base import Capabilities, Completion, CompletionMethod, MethodOptions
 from kittishape.tracking.frames import NormalisedFrame, resample
 
 
@@ -61,12 +61,17 @@ class AccumulateMethod(CompletionMethod):
     every frame's output fuses the whole tracklet (a second pass over the stacked crops)."""
 
     name = "accumulate"
+    capabilities = Capabilities(offline=True)
 
     def __init__(self, n_out: int = 2048, max_points: int = 65536, offline: bool = False
                  ) -> None:
         self.n_out = n_out
         self.max_points = max_points
         self.offline = offline
+
+    @classmethod
+    def build(cls, o: MethodOptions) -> AccumulateMethod:
+        return cls(n_out=o.n_out, offline=o.offline)
 
     @property
     def passes(self) -> int:

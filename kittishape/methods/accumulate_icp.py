@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from kittishape.methods.base import Completion, CompletionMethod
+from kittishape.methods.base import Completion, CompletionMethod, MethodOptions
 from kittishape.tracking.frames import NormalisedFrame, resample
 
 
@@ -81,6 +81,10 @@ class AccumulateICPMethod(CompletionMethod):
     def __init__(self, n_out: int = 2048, icp: ICPConfig = ICPConfig()) -> None:
         self.n_out = n_out
         self.icp = icp
+
+    @classmethod
+    def build(cls, o: MethodOptions) -> AccumulateICPMethod:
+        return cls(n_out=o.n_out)
 
     def config(self) -> dict[str, Any]:
         return {"method": self.name, "n_out": self.n_out, "icp": asdict(self.icp)}

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -36,21 +37,79 @@ class Completion:
         return undo_alignment(self.points, self.rotation, self.translation)
 
 
+@dataclass(frozen=True)
+class Capabilities:
+    """What a method can do, declared by its class: everything the run (``kittishape.run``),
+    the CLI and the research tools branch on, so that none of them tests a method's name or
+    attributes.
+
+    Attributes:
+        network: runs network weights: the run resolves the weights file and keeps its SHA-256
+            in the results folder's identity, and the precision and the batch size count there
+            too (batches run at a fixed row count: :attr:`MethodOptions.batch_size`).
+        pose_refine: has the pose refinement switch (``--pose-refine/--no-pose-refine``; it
+            counts in the identity).
+        offline: has an offline mode (``--offline``: :attr:`CompletionMethod.passes` > 1).
+        realign: its alignment can be applied again to its own output (evaluate's ``:align2``).
+        io_threads: the stream reads, crops and writes on helper threads beside it: worth it
+            where a step spends long stretches outside the GIL (torch, the native
+            registration); beside a Python-bound step those threads only contend for the GIL,
+            so the method's own thread does that work between steps (the figures still run
+            beside it).
+        concurrent_steps: ``step`` may run on several threads at once for disjoint tracklets
+            (the stream runs a frame's batches side by side, one torch thread each); its
+            outputs do not depend on the torch thread count.
+    """
+
+    network: bool = False
+    pose_refine: bool = False
+    offline: bool = False
+    realign: bool = False
+    io_threads: bool = False
+    concurrent_steps: bool = False
+
+
+@dataclass(frozen=True)
+class MethodOptions:
+    """What a method may need to be built (each method reads only its own fields)."""
+
+    n_out: int = 2048  # output points
+    weights: Path | None = None  # network: the weights file (None: the shipped ones)
+    precision: str = "fp32"  # network: fp32 / bf16
+    device: str = "cpu"
+    template: Path | None = None  # template: the template file (None: weights/template.npz)
+    batch_size: int | None = None  # network: every batch padded to this many rows (bit-exact)
+    pose_refine: bool = True  # with Capabilities.pose_refine
+    offline: bool = False  # with Capabilities.offline
+    align_iters: int = 1  # with Capabilities.realign: the alignment applied this many times
+
+
 class CompletionMethod(ABC):
     """Base class: ``new_state`` per tracklet, ``step`` per batch of frames.
 
     Offline methods see every tracklet more than once: the caller streams all frames ``passes``
     times, calls :meth:`next_pass` between passes, and keeps only the last pass's outputs, so
     every frame's output can draw on the whole tracklet.
+
+    A method is built by :meth:`build` from :class:`MethodOptions` and declares what it can do
+    in :attr:`capabilities`; adding one is a file in ``kittishape/methods/`` and a line in
+    :data:`kittishape.methods.METHODS` (docs/design.md, *Adding a method*).
     """
 
     name: str = "base"
+    capabilities: ClassVar[Capabilities] = Capabilities()
     passes: int = 1
-    # whether the streaming pipeline reads, crops and writes on helper threads beside the
-    # method: worth it where a step spends long stretches outside the GIL (torch, the native
-    # registration); beside a Python-bound step those threads only contend for the GIL, so
-    # the method's own thread does that work between steps (the figures still run beside it)
-    io_threads: bool = False
+    input_points: int | None = None  # the input size the method needs (None: any)
+
+    @classmethod
+    def build(cls, options: MethodOptions) -> CompletionMethod:
+        """The method for ``options`` (a method with settings overrides this)."""
+        return cls()
+
+    @classmethod
+    def default_weights(cls) -> Path | None:
+        """The weights file a network runs without ``--weights`` (None: no network)."""
+        return None
 
     def next_pass(self, states: list[Any]) -> None:  # noqa: B027  (online methods: nothing)
         """Prepare the tracklets' states (each seen to its end) for another pass."""

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from kittishape.methods.base import Completion, CompletionMethod
+from kittishape import settings
+from kittishape.methods.base import Capabilities, Completion, CompletionMethod, MethodOptions
 from kittishape.model.network import TemporalCompletionNet, TrackState
 from kittishape.tracking.frames import NormalisedFrame
 
@@ -18,10 +18,7 @@ WEIGHTS_NAME = "temporal_cpu512.safetensors"
 
 def default_weights() -> Path:
     """``$KITTISHAPE_WEIGHTS``, else the weights shipped in the repository's ``weights/``."""
-    env = os.environ.get("KITTISHAPE_WEIGHTS")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[2] / "weights" / WEIGHTS_NAME
+    return settings.weights() or Path(__file__).resolve().parents[2] / "weights" / WEIGHTS_NAME
 
 
 class TemporalMethod(CompletionMethod):
@@ -42,10 +39,10 @@ class TemporalMethod(CompletionMethod):
     """
 
     name = "temporal"
-    # step() may run on several threads at once for disjoint tracklets (the pipeline runs a
-    # frame's batches side by side); its outputs do not depend on the torch thread count
-    concurrent_steps = True
-    io_threads = True  # torch releases the GIL in its ops: reading and writing overlap them
+    # torch releases the GIL in its ops (io_threads: reading and writing overlap them), and
+    # the outputs do not depend on the torch thread count (concurrent_steps)
+    capabilities = Capabilities(network=True, pose_refine=True, offline=True, realign=True,
+                                io_threads=True, concurrent_steps=True)
 
     def __init__(self, net: TemporalCompletionNet, info: dict | None = None,
                  precision: str = "fp32", device: str = "cpu", refine: bool = True,
@@ -64,6 +61,17 @@ class TemporalMethod(CompletionMethod):
         self.pad_to = pad_to
         self.offline = offline
         self.pose_refine = pose_refine
+        self.input_points = self.net.cfg.n_points
+
+    @classmethod
+    def default_weights(cls) -> Path:
+        return default_weights()
+
+    @classmethod
+    def build(cls, o: MethodOptions) -> TemporalMethod:
+        return cls.from_weights(o.weights, precision=o.precision, device=o.device,
+                                pad_to=o.batch_size, offline=o.offline,
+                                pose_refine=o.pose_refine, align_iters=o.align_iters)
 
     @property
     def passes(self) -> int:

@@ -21,15 +21,15 @@ the two agree to float32 rounding (the mean and variance are summed in another o
 
 from __future__ import annotations
 
-import os
 import threading
 
 import torch
 from torch import nn
 
+from kittishape import settings
 from kittishape.native import fused_kernel as _fused_native  # None: the plain torch layers
 
-_ENABLED = _fused_native is not None and os.environ.get("KITTISHAPE_FUSED", "1") != "0"
+_ENABLED = _fused_native is not None and settings.fused_enabled()
 _PAR_MIN = 1 << 16  # row values from which the kernel splits rows over the torch thread count
 
 

@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from kittishape import settings
+from kittishape.methods import capabilities
 from kittishape.model.network import TemporalCompletionNet, TrackState, typical_box
 
 SENSOR_HZ = 10.0  # KITTI's velodyne
@@ -200,7 +202,7 @@ def bench_crop(root: Path, seq: int, tracks: Path, frames: int = 30) -> dict:
     """Reading + cropping time per scan for every confident track box of a sequence (a frame's
     boxes together, as the pipeline crops)."""
     from kittishape.datasets.kitti_tracking import KittiTrackingSequence
-    from kittishape.run.pipeline import AB3DMOT_CAR_THRESHOLD
+    from kittishape.run.config import AB3DMOT_CAR_THRESHOLD
     from kittishape.tracking.frames import CropConfig, crop_boxes, normalise_crop
     from kittishape.tracking.tracklets import build_tracklets
 
@@ -254,7 +256,7 @@ def run_complete(args: list[str]) -> tuple[float, float]:
     """``kittishape complete ARGS`` as a child process: (wall seconds, the child's peak resident
     memory in MB)."""
     with tempfile.TemporaryDirectory() as d, tempfile.TemporaryFile() as err:
-        env = dict(os.environ, KITTISHAPE_PEAK_FILE=str(Path(d) / "peak"))
+        env = dict(os.environ, **{settings.PEAK_FILE: str(Path(d) / "peak")})
         t = time.perf_counter()
         p = subprocess.run([sys.executable, "-c", _CHILD, "complete", *args], env=env,
                            stdout=subprocess.DEVNULL, stderr=err, check=False)
@@ -277,7 +279,7 @@ def bench_end_to_end(net: TemporalCompletionNet | None, weights: Path | None,
     Args:
         net: an untrained network to run (a ``--preset``), saved to a temporary weights file;
             None: ``weights`` (None: the shipped ones).
-        precisions: for ``temporal``; bf16 only where it is fast (the caller checks).
+        precisions: for a network's runs; bf16 only where it is fast (the caller checks).
 
     Returns:
         One row per run (seconds, boxes, frames, boxes/s, frames/s, ratio to the 10 Hz sensor,
@@ -300,11 +302,12 @@ def bench_end_to_end(net: TemporalCompletionNet | None, weights: Path | None,
             save_weights(net, weights, {"stage": 0, "note": "untrained (benchmark)"})
         rows = []
         for method in methods:
-            for prec in (precisions if method == "temporal" else ("fp32",)):
+            network = capabilities(method).network  # weights, precision, the network's time
+            for prec in (precisions if network else ("fp32",)):
                 out = work / f"out_{method}_{prec}"
                 args = ["--seq", "1", "--root", str(root), "--method", method, "--out", str(out),
                         "-q"]
-                if method == "temporal":
+                if network:
                     args += ["--precision", prec] + (["--weights", str(weights)] if weights
                                                      else [])
                 wall, rss = run_complete(args)
@@ -314,15 +317,75 @@ def bench_end_to_end(net: TemporalCompletionNet | None, weights: Path | None,
                 scans = run["scans_read"] + run["bad_scans"]
                 net_s = run["timings"].get("method_s", 0.0)
                 rows.append({
-                    "method": method, "precision": prec if method == "temporal" else "",
+                    "method": method, "precision": prec if network else "",
                     "seconds": wall, "boxes": n_boxes, "frames": scans,
                     "boxes_per_s": n_boxes / wall, "frames_per_s": scans / wall,
                     "x_sensor": scans / wall / SENSOR_HZ, "peak_rss_mb": rss,
-                    "network_s": net_s if method == "temporal" else float("nan"),
-                    "pipeline_share": (wall - net_s) / net_s if method == "temporal" and net_s
+                    "network_s": net_s if network else float("nan"),
+                    "pipeline_share": (wall - net_s) / net_s if network and net_s
                     else float("nan"),
                 })
         return rows, facts
     finally:
         if tmp is not None:
             tmp.cleanup()
+
+
+def load_net(weights: Path | None = None, preset: str | None = None) -> TemporalCompletionNet:
+    """An untrained network of a preset (``--preset``), else the weights' [the shipped]."""
+    if preset is not None:
+        from kittishape.model.config import PRESETS
+
+        return TemporalCompletionNet(PRESETS[preset]).eval()
+    from kittishape.methods.temporal import default_weights
+    from kittishape.model.io import load_weights
+
+    return load_weights(weights or default_weights())[0]
+
+
+def model_info(net: TemporalCompletionNet) -> str:
+    """``kittishape model-info``: the config, parameters per part and FLOPs per object."""
+    lines = [json.dumps(net.cfg.to_dict(), indent=1)]
+    lines += [f"{k:32s} {v:>12,}" for k, v in net.parameter_count().items()]
+    lines.append(f"{'GFLOP per object (one online step)':32s} {model_flops(net) / 1e9:12.2f}")
+    return "\n".join(lines)
+
+
+def benchmark(weights: Path | None, preset: str | None, root: Path | None, seq: int,
+              tracks: Path | None, batches: tuple[int, ...], reps: int, model: bool, e2e: bool,
+              e2e_frames: int, e2e_cars: int, e2e_methods: tuple[str, ...]):
+    """``kittishape benchmark``: yields its report block by block, as each part is measured."""
+    import pandas as pd
+
+    def table(rows):
+        return pd.DataFrame(rows).to_string(index=False, float_format=lambda v: f"{v:.2f}")
+
+    fast = bf16_is_fast()
+    yield (f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
+           f"OMP_WAIT_POLICY={settings.omp_wait_policy()}, bf16 "
+           f"{'fast (AMX / AVX512-BF16)' if fast else 'slow here: fp32 only'}")
+    torch_net = load_net(weights, preset) if model or (e2e and preset) else None
+    if model:
+        counts = torch_net.parameter_count()
+        yield "parameters: " + ", ".join(f"{k} {v:,}" for k, v in counts.items())
+        yield table(bench_model(torch_net, batches, reps, fast))
+        yield ("ms_per_object: one step on all threads; side_by_side_ms: one step per "
+               "thread at once, one torch thread each (as `complete` runs its batches)")
+        yield ("x_floor(_side): ms per object over the FLOP floor; max_diff_vs_fp32: max "
+               "output coordinate difference to fp32 (normalised units), cd_vs_fp32_x1e4: "
+               "Chamfer distance x1e4 to the fp32 output, both on the fixed input")
+    if e2e:
+        rows, facts = bench_end_to_end(torch_net if preset else None, weights, e2e_methods,
+                                       e2e_frames, e2e_cars,
+                                       precisions=("fp32", "bf16") if fast else ("fp32",))
+        yield (f"end to end: kittishape complete on a simulated sequence of "
+               f"{facts['frames']} frames, {facts['cars']} cars (seed {facts['seed']}), "
+               "one process per run")
+        yield table(rows)
+        yield (f"x_sensor: frames/s over the {SENSOR_HZ:.0f} Hz sensor; pipeline_share: (total - "
+               "network) / network for temporal")
+    if root is not None:
+        r = bench_crop(root, seq, tracks if tracks else root / "training" / "tracker" / "data_0")
+        yield (f"read + crop: {r['read_crop_ms_per_scan']:.1f} ms/scan (read "
+               f"{r['read_ms_per_scan']:.1f}, crop {r['crop_ms_per_scan']:.1f}; "
+               f"{r['boxes']} boxes in {r['scans']} scans)")

@@ -78,19 +78,21 @@ def real_pose_table(root: Path, tracks: str, methods: dict[str, CompletionMethod
         n_points: points per cropped frame (the network's input size).
     """
     from kittishape.datasets.kitti_tracking import KittiTrackingSequence
-    from kittishape.run.pipeline import CompletionPipeline, PipelineConfig
+    from kittishape.run.config import PipelineConfig
+    from kittishape.run.pipeline import CompletionPipeline
     from kittishape.tracking.frames import CropConfig
 
     labels = KittiTrackingSequence(Path(root), "training", seq).tracks("gt")
     rows: dict[str, dict] = {}
     with tempfile.TemporaryDirectory(prefix="kittishape-real-") as tmp:
         for name, method in methods.items():
-            w = getattr(method, "weights", None)  # recorded as the run's weights
+            built = method.config()  # its weights are recorded as the run's
+            w = built.get("weights")
             cfg = PipelineConfig(seq=seq, root=str(root), tracks=str(tracks),
                                  out=str(Path(tmp) / name.replace(":", "-")),
                                  method=name.split(":")[0], frames=frames, seed=seed,
                                  weights=str(w) if w else None,
-                                 offline=bool(getattr(method, "offline", False)),
+                                 offline=bool(built.get("offline", False)),
                                  crop=CropConfig(n_points=n_points))
             summary = CompletionPipeline(cfg, quiet=True, method=method).run()
             m = match_to_labels(pd.read_csv(summary.out_dir / "frames.csv"), labels, max_dist)

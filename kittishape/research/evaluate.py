@@ -34,7 +34,14 @@ from kittishape import progress
 from kittishape.datasets.meshes import mesh_files
 from kittishape.datasets.simcars import SimCarsDataset
 from kittishape.loss.emd import emd_corresponding
-from kittishape.methods import METHODS, VARIANTS, CompletionMethod, make_method
+from kittishape.methods import (
+    METHODS,
+    VARIANTS,
+    CompletionMethod,
+    MethodOptions,
+    method_class,
+    variant_options,
+)
 from kittishape.methods.temporal import TemporalMethod
 from kittishape.model.network import TrackState
 from kittishape.ops.chamfer import chamfer_distance
@@ -149,7 +156,7 @@ def _ablation_tables(cfg: EvalConfig, method: TemporalMethod,
                      ) -> dict[str, pd.DataFrame]:
     """The paper's tables on procedural test cars (paper disturbance): frames, alignment,
     inputs and their long form ``raw``."""
-    n_pts = method.net.cfg.n_points
+    n_pts = method.input_points
     rows, align_rows, input_rows = [], [], []
     for d in progress.track(range(cfg.draws), "evaluating (draws)", quiet):
         ds = SimCarsDataset(Path(cfg.data), "test", n_frames=cfg.frames, n_points=n_pts,
@@ -242,21 +249,8 @@ def eval_method(spec: str, **kw) -> CompletionMethod:
     ``align2`` (the network's T-Nets run twice), ``noicp`` (the T-Net's alignment without
     the pose refinement that ``temporal`` and ``complete`` apply), so variants are compared in
     one table."""
-    from kittishape.errors import UserError
-
-    name, *variants = spec.split(":")
-    method = make_method(name, **kw)
-    for v in variants:
-        attr = {"offline": "offline", "align2": "align_iters", "noicp": "pose_refine"}[v]
-        if not hasattr(method, attr):
-            raise UserError(f"method '{name}' has no variant '{v}'")
-        if v == "offline":
-            method.offline = True
-        elif v == "noicp":
-            method.pose_refine = False
-        else:
-            method.align_iters = method.net.encoder.align_iters = 2
-    return method
+    name, options = variant_options(spec, MethodOptions(**kw))
+    return method_class(name).build(options)
 
 
 def _evaluate(cfg: EvalConfig, quiet: bool) -> dict[str, pd.DataFrame]:
@@ -275,7 +269,7 @@ def _evaluate(cfg: EvalConfig, quiet: bool) -> dict[str, pd.DataFrame]:
         net = TemporalMethod.from_weights(weights)
     # the input size of the network, whichever variant of it runs (temporal:noicp alone too)
     nets = [m for m in [net, *methods.values()] if isinstance(m, TemporalMethod)]
-    n_points = nets[0].net.cfg.n_points if nets else CropConfig().n_points
+    n_points = nets[0].input_points if nets else CropConfig().n_points
     tables: dict[str, pd.DataFrame] = {}
     if cfg.ablations and cfg.shapes > 0:
         tables.update(_ablation_tables(cfg, net, {k: m for k, m in methods.items()

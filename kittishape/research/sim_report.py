@@ -91,3 +91,43 @@ def tracker_errors(gt: list[TrackRow], trk: list[TrackRow], min_score: float = 3
             "centre_err_median_m": float(np.median(centre)) if n else math.nan,
             "heading_err_median_deg": float(np.median(heading)) if n else math.nan,
             "flips_180": flips, "mean_distance_m": float(np.mean(dists)) if n else math.nan}
+
+
+def sim_report(real_root: Path, real_seq: int = 12, real_tracks: Path | None = None,
+               real_frames: int = 30, object_root: Path | None = None,
+               sim_root: Path | None = None, sim_seq: int = 17) -> str:
+    """``kittishape sim-report``: points per car box by distance and tracker errors, a
+    simulated sequence [the embedded one] next to real KITTI."""
+    from kittishape.sim.embedded import embedded_root
+
+    sim_root = sim_root or embedded_root(sim_seq)
+    tables = {f"real {real_seq:04d}": box_points_sequence(real_root, real_seq, real_frames)}
+    if object_root is not None:
+        tables["real object"] = box_points_object(object_root)
+    tables[f"sim {sim_seq:04d}"] = box_points_sequence(sim_root, sim_seq)
+    lines = ["Points per Car box (no margin) by distance [m]: median, number of boxes",
+             by_distance(tables).to_string(float_format=lambda v: f"{v:.0f}")]
+    rs = KittiTrackingSequence(real_root, "training", real_seq)
+    ss = KittiTrackingSequence(sim_root, "training", sim_seq)
+    rows = {}
+    if real_tracks is not None:
+        gt = [r for r in rs.tracks("gt") if r.frame < real_frames]
+        rows[f"real {real_seq:04d} AB3DMOT"] = tracker_errors(
+            gt, [r for r in rs.tracks(real_tracks) if r.frame < real_frames])
+    rows[f"sim {sim_seq:04d} tracker"] = tracker_errors(ss.tracks("gt"), ss.tracks(None))
+    lines += ["\nTracker error vs ground truth (tracks with mean score >= 3.24)",
+              pd.DataFrame(rows).T.to_string(float_format=lambda v: f"{v:.3f}")]
+    return "\n".join(lines)
+
+
+def write_gallery(out: Path, count: int = 36, seed: int = 0) -> str:
+    """``kittishape gallery``: a PNG of ``count`` generated cars; returns what it drew."""
+    from collections import Counter
+
+    from kittishape.figures.render import gallery_figure, save_png
+    from kittishape.sim.shapes import generate_car
+
+    cars = [generate_car(seed + k) for k in range(count)]
+    save_png(gallery_figure(cars, 6), out)
+    return f"{count} cars -> {out}: " + ", ".join(
+        f"{k} {v}" for k, v in sorted(Counter(c.style for c in cars).items()))

@@ -262,3 +262,15 @@ def _info(cfg: TrainConfig, w: LossWeights, step: int, seconds: float, dev, bf16
             "loss_weights": asdict(w), "seconds": round(seconds, 1), "hardware": hw,
             "date": time.strftime("%Y-%m-%d"), "torch": torch.__version__}
 
+
+def stage_init(run_dir: Path, stage: int, init: Path | None) -> Path | None:
+    """The weights a stage starts from: ``init``, else for stages 2 and 3 the previous stage's
+    (UserError if it is not trained yet)."""
+    if init is None and stage > 1:
+        init = Path(run_dir) / f"stage{stage - 1}.safetensors"
+        if not init.is_file():
+            from kittishape.errors import UserError
+
+            raise UserError(f"stage {stage} starts from {init}: train stage {stage - 1} first "
+                            "or pass --init")
+    return init

@@ -23,7 +23,6 @@ builds the method (loads the network) once and keeps it for all its tasks.
 
 from __future__ import annotations
 
-import math
 import re
 import threading
 import time
@@ -31,27 +30,26 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import numpy as np
-
+from kittishape.datasets.kitti_tracking import check_root
 from kittishape.errors import NoTracksError, UserError
-from kittishape.formats.table import read_rows, to_csv
+from kittishape.formats.kitti import velodyne_dir
 from kittishape.methods import CompletionMethod
+from kittishape.run.config import PipelineConfig, load_method, resolve_weights
 from kittishape.run.pipeline import (
-    CompletionPipeline,
-    PipelineConfig,
+    FolderError,
     RunSummary,
     Say,
+    SequencePlan,
     StreamStats,
-    load_method,
+    plan_sequence,
     print_message,
-    resolve_weights,
+    stream_tracklets,
 )
+from kittishape.run.pipeline import finish_sequence as _finish
+from kittishape.run.tables import write_summary
 from kittishape.tracking.tracklets import Tracklet
 
 EMBEDDED_DEFAULT_SEQS = (17,)  # what ``--seq all`` means with no KITTI root
-SUMMARY_COLUMNS = ["seq", "status", "tracklets", "frames", "ok", "too_few_points", "no_scan",
-                   "bad_scan", "bad_scans", "pairs", "cd_x1e4", "error"]  # rows by status;
-# bad_scans: distinct scans that were bad
 
 
 # ---------------------------------------------------------------------------------- sequences
@@ -80,11 +78,25 @@ def parse_seqs(spec: str, available: Callable[[], list[int]]) -> list[int]:
 
 def available_sequences(root: Path, split: str = "training") -> list[int]:
     """Sequences with at least one scan under ``root/split/velodyne/SSSS/``."""
-    base = Path(root) / split / "velodyne"
+    base = velodyne_dir(root, split)
     if not base.is_dir():
         return []
     return sorted(int(d.name) for d in base.iterdir()
                   if re.fullmatch(r"\d{4}", d.name) and d.is_dir() and any(d.glob("*.bin")))
+
+
+def sequences_of(root: Path, split: str, spec: str) -> list[int]:
+    """The sequences ``spec`` names (:func:`parse_seqs`) in a KITTI root, each checked to have
+    its velodyne folder (UserError: the root, the split or a sequence is missing)."""
+    check_root(root, split)
+    seqs = parse_seqs(spec, lambda: available_sequences(root, split))
+    absent = [s for s in seqs if not velodyne_dir(root, split, s).is_dir()]
+    if absent:
+        listed = ", ".join(f"{s:04d}" for s in absent[:5]) + (", ..." if len(absent) > 5 else "")
+        raise UserError(f"sequence {listed} not found: no folder "
+                        f"{velodyne_dir(root, split, absent[0])}"
+                        + (f" (and {len(absent) - 1} more)" if len(absent) > 1 else ""))
+    return seqs
 
 
 # ------------------------------------------------------------------------------ the work units
@@ -119,7 +131,7 @@ class _Plan:
     cfg: PipelineConfig
     groups: list[list[str]]  # tracklet keys of each unit of work (pending ones only)
     frames: list[int]  # pending box-frames of each group (for the progress bar)
-    pipeline: CompletionPipeline
+    seq: SequencePlan
     stats: StreamStats = field(default_factory=StreamStats)
     errors: list[str] = field(default_factory=list)
     left: int = 0
@@ -204,13 +216,8 @@ def run_group(cfg: PipelineConfig, keys: list[str], strict: bool, weights_sha256
         if resolve_weights(cfg)[1] != weights_sha256:
             raise UserError(f"the weights at {cfg.weights} differ from the ones the run "
                             "started with (a worker sees another file?)")
-        p = CompletionPipeline(cfg, quiet=quiet, method=cached_method(cfg), strict=strict,
-                               say=sink, lock=False, tracklets=tracklets)
-        p.bars = say is not None
-        if label:
-            p.label = label
-        want = set(keys)
-        stats = p.stream([t for t in p.tracklets if t.key in want])
+        stats = stream_tracklets(cfg, keys, cached_method(cfg), strict, sink, quiet, label,
+                                 bars=say is not None, tracklets=tracklets)
     except UserError as e:
         error = str(e)
     return GroupResult(stats, error, messages, os.getpid(), _LOADS)
@@ -222,9 +229,7 @@ def finish_sequence(cfg: PipelineConfig, stats: StreamStats, error: str | None, 
     """Write a sequence's tables and run.json (in any process); returns the summary, or the
     error that stopped it. ``tracklets``: as for :func:`run_group`."""
     try:
-        p = CompletionPipeline(cfg, quiet=True, lock=False, tracklets=tracklets)
-        p.skipped = skipped
-        return p.finish(stats, error), None
+        return _finish(cfg, stats, error, skipped, tracklets), None
     except UserError as e:
         return None, str(e)
 
@@ -255,13 +260,11 @@ def run_batch(base: PipelineConfig, seqs: list[int], opts: BatchOptions,
     if weights is not None:
         base = replace(base, weights=str(weights))
     method = cached_method(base)  # bad weights: a usage error before any work
-    if method.io_threads and not opts.quiet:
+    if method.capabilities.io_threads and not opts.quiet:
         # the printed summary's pandas (~0.2 s) while the network runs, not after (the tables
         # need none)
         _import_in_background("pandas")
-    net = getattr(method, "net", None)
-    n_in = getattr(getattr(net, "cfg", None), "n_points", None)
-    base = replace(base, crop=replace(base.crop, n_points=points or n_in or 2048))
+    base = replace(base, crop=replace(base.crop, n_points=points or method.input_points or 2048))
     with RunLock(out) as lock:
         if lock.stale_owner and not opts.quiet:
             say("note", f"{out}: took over the lock of a run that died (pid "
@@ -305,10 +308,11 @@ def _plan(base: PipelineConfig, seqs: list[int], opts: BatchOptions, method: Com
     plans = []
     for s in seqs:
         cfg = replace(base, seq=s)
-        try:  # the sequence's own data: calib, tracks (a failure here fails this sequence)
-            p = CompletionPipeline(cfg, quiet=opts.quiet, overwrite=opts.overwrite, method=method,
-                                   strict=opts.strict, say=say, lock=False)
-            _ = p.tracklets
+        try:  # the sequence's own data: calib, tracks (a failure here fails this sequence);
+            # its output folder (settings guard, --overwrite): a problem there stops the run
+            sp = plan_sequence(cfg, method, opts.quiet, opts.overwrite, opts.strict, say)
+        except FolderError:
+            raise
         except NoTracksError as e:
             outcomes[s] = SeqOutcome(s, "no_tracks", str(e))
             if not opts.quiet:
@@ -318,16 +322,14 @@ def _plan(base: PipelineConfig, seqs: list[int], opts: BatchOptions, method: Com
             outcomes[s] = SeqOutcome(s, "failed", str(e))
             say("error", f"sequence {s:04d} failed: {e}")
             continue
-        # the output folder (settings guard, --overwrite): a problem here is a usage error
-        pending = {t.key for t in p.prepare()}
         groups, frames = [], []
-        rows = {t.key: len(t.rows) for t in p.tracklets}
-        for g in group_tracklets(p.tracklets, opts.group_frames):
-            keys = [k for k in g if k in pending]
+        rows = {t.key: len(t.rows) for t in sp.tracklets}
+        for g in group_tracklets(sp.tracklets, opts.group_frames):
+            keys = [k for k in g if k in sp.pending]
             if keys:
                 groups.append(keys)
                 frames.append(sum(rows[k] for k in keys))
-        plans.append(_Plan(len(plans), cfg, groups, frames, p, left=len(groups)))
+        plans.append(_Plan(len(plans), cfg, groups, frames, sp, left=len(groups)))
     return plans
 
 
@@ -346,21 +348,21 @@ def _execute_serial(plans: list[_Plan], opts: BatchOptions, sha: str | None, say
     for plan in plans:
         t0 = time.perf_counter()
         for g, keys in enumerate(plan.groups):
-            label = plan.pipeline.label
+            label = plan.seq.label
             if len(plans) > 1:
                 label = f"{plan.cfg.seq:04d} ({plan.index + 1}/{len(plans)}) {plan.cfg.method}"
             if len(plan.groups) > 1:
                 label += f" group {g + 1}/{len(plan.groups)}"
             # the plan read this sequence's tracks and built its tracklets: not again here
             res = run_group(plan.cfg, keys, opts.strict, sha, quiet=opts.quiet, label=label,
-                            say=say, tracklets=plan.pipeline.tracklets)
+                            say=say, tracklets=plan.seq.tracklets)
             plan.stats = plan.stats.add(res.stats)
             if res.error:
                 plan.errors.append(res.error)
                 break  # the sequence failed: finish what is done, go on with the next one
         summary, err = finish_sequence(plan.cfg, plan.stats, plan.errors[0] if plan.errors
-                                       else None, plan.pipeline.skipped,
-                                       plan.pipeline.tracklets)
+                                       else None, plan.seq.skipped,
+                                       plan.seq.tracklets)
         outcomes[plan.cfg.seq] = _outcome(plan, summary, err, say, time.perf_counter() - t0)
 
 
@@ -402,7 +404,7 @@ def _execute_dask(plans: list[_Plan], opts: BatchOptions, sha: str | None, say: 
                 futures.append(f)
             if not plan.groups:
                 f = client.submit(finish_sequence, plan.cfg, plan.stats, None,
-                                  plan.pipeline.skipped, pure=False, priority=1)
+                                  plan.seq.skipped, pure=False, priority=1)
                 owner[f.key] = (plan, "finish", 0)
                 futures.append(f)
         total = sum(sum(p.frames) for p in plans)
@@ -428,7 +430,7 @@ def _execute_dask(plans: list[_Plan], opts: BatchOptions, sha: str | None, say: 
                 if plan.left == 0:
                     ff = client.submit(finish_sequence, plan.cfg, plan.stats,
                                        plan.errors[0] if plan.errors else None,
-                                       plan.pipeline.skipped, pure=False, priority=1)
+                                       plan.seq.skipped, pure=False, priority=1)
                     owner[ff.key] = (plan, "finish", 0)
                     pending.add(ff)
         return engine
@@ -437,70 +439,3 @@ def _execute_dask(plans: list[_Plan], opts: BatchOptions, sha: str | None, say: 
             client.close()
         if cluster is not None:
             cluster.close()
-
-
-# --------------------------------------------------------------------------------- the summary
-def sequence_row(outcome: SeqOutcome, out: Path) -> dict:
-    """One summary row, from the sequence's files (so a resumed run writes the same row)."""
-    row = dict.fromkeys(SUMMARY_COLUMNS, "")
-    row.update(seq=outcome.name, status=outcome.status, error=outcome.error)
-    d = out / outcome.name
-    frames = read_rows(d / "frames.csv")
-    cons = read_rows(d / "consistency.csv")
-    if frames is not None and "status" in frames[0]:
-        rows = frames[1]
-        status = [r["status"] for r in rows]
-        row.update(tracklets=len({r["tracklet"] for r in rows if r.get("tracklet")}),
-                   frames=len(rows),
-                   bad_scans=len({r.get("frame") for r in rows if r["status"] == "bad_scan"}),
-                   **{s: status.count(s) for s in ("ok", "too_few_points", "no_scan",
-                                                   "bad_scan")})
-    if cons is not None and "cd_x1e4" in cons[0]:
-        try:
-            cd = np.array([float(r["cd_x1e4"]) for r in cons[1] if r["cd_x1e4"] != ""])
-        except ValueError:  # a damaged table: no figure rather than a wrong one
-            cd = np.array([])
-        row.update(pairs=len(cons[1]), cd_x1e4=float(cd.mean()) if len(cd) else "")
-    return {k: (v if not (isinstance(v, float) and math.isnan(v)) else "") for k, v in row.items()}
-
-
-def summary_table(result: BatchResult) -> list[dict]:
-    """One :func:`sequence_row` per sequence of the run."""
-    return [sequence_row(o, result.out) for o in result.outcomes]
-
-
-def write_summary(result: BatchResult) -> Path:
-    from kittishape.formats.atomic import atomic_write_text
-
-    p = result.out / "summary.csv"
-    atomic_write_text(p, to_csv(summary_table(result), SUMMARY_COLUMNS, "%.6g"))
-    return p
-
-
-def format_summary_table(result: BatchResult) -> str:
-    """The per-sequence table printed at the end of a run, with a totals line."""
-    t = summary_table(result)
-    cols = ["seq", "status", "tracklets", "ok", "too_few_points", "no_scan", "bad_scans",
-            "pairs", "cd_x1e4"]
-    heads = ["seq", "status", "tracklets", "ok", "few_pts", "no_scan", "bad_scans", "pairs",
-             "CD x1e4"]
-    widths = [6, 10, 10, 8, 8, 8, 10, 7, 9]
-
-    def cell(v, w, i):
-        if isinstance(v, float):
-            v = f"{v:.2f}"
-        return f"{v!s:<{w}}" if i < 2 else f"{v!s:>{w}}"
-
-    lines = ["".join(cell(h, w, i) for i, (h, w) in enumerate(zip(heads, widths)))]
-    lines.append("-" * len(lines[0]))
-    secs = {o.name: o.seconds for o in result.outcomes}
-    for d in t:
-        line = "".join(cell(d[c], w, i) for i, (c, w) in enumerate(zip(cols, widths)))
-        lines.append(line + (f"  {secs[d['seq']]:.0f} s" if secs.get(d["seq"]) else ""))
-    num = {c: sum(int(d[c]) for d in t if d[c] != "") for c in cols[2:8]}
-    n_failed = len(result.failed)
-    lines.append("-" * len(lines[0]))
-    lines.append(f"{len(t)} sequence(s): {n_failed} failed, {num['bad_scans']} bad scan(s), "
-                 f"{num['ok']} frame(s) completed, {num['pairs']} pair(s); "
-                 f"{result.seconds:.0f} s ({result.engine})")
-    return "\n".join(lines)

@@ -14,14 +14,15 @@ import sys
 import tempfile
 from pathlib import Path
 
+from kittishape import settings
+
 EMBEDDED_VERSION = "sim-v2"  # v2: the widened procedural car space
 EMBEDDED_FRAMES = 40
 EMBEDDED_CARS = 6
 
 
 def cache_dir() -> Path:
-    env = os.environ.get("KITTISHAPE_CACHE")
-    return Path(env) if env else Path.home() / ".cache" / "kittishape"
+    return settings.cache_dir()
 
 
 def embedded_root(seq: int, quiet: bool = False) -> Path:

@@ -20,8 +20,16 @@ from pathlib import Path
 
 import numpy as np
 
+from kittishape.errors import UserError
 from kittishape.formats.atomic import atomic_write_bytes, atomic_write_text
-from kittishape.formats.kitti import Calib, TrackRow, format_track_line, write_calib, write_velodyne
+from kittishape.formats.kitti import (
+    Calib,
+    TrackRow,
+    format_track_line,
+    velodyne_dir,
+    write_calib,
+    write_velodyne,
+)
 from kittishape.geometry.boxes import box_corners, rect_pose_to_box, transform
 from kittishape.sim.lidar import LidarModel
 from kittishape.sim.scene import make_scene, render_frame
@@ -93,7 +101,7 @@ def simulate_sequence(root: Path, seq: int, n_frames: int = 40, n_cars: int = 6,
     for f in range(n_frames):
         pts, n_hit, poses = render_frame(scene, f, lidar, rng)
         total_pts += len(pts)
-        write_velodyne(base / "velodyne" / name / f"{f:06d}.bin", pts)
+        write_velodyne(velodyne_dir(root, "training", seq) / f"{f:06d}.bin", pts)
         for a in scene.actors:
             row = _label(f, a.track_id, poses[a.track_id], a.car.dims, calib)
             if row is not None and math.hypot(row.x, row.z) <= 70.0:
@@ -129,3 +137,9 @@ def _save_npy(path: Path, arr: np.ndarray) -> None:
     buf = io.BytesIO()
     np.save(buf, arr)
     atomic_write_bytes(path, buf.getvalue())
+
+
+def check_new_sequence(root: Path, seq: int, overwrite: bool) -> None:
+    """UserError if ``root`` holds sequence ``seq`` already and not ``overwrite``."""
+    if velodyne_dir(root, "training", seq).exists() and not overwrite:
+        raise UserError(f"{root}: sequence {seq:04d} exists: pass --overwrite")

@@ -1,0 +1,104 @@
+"""The simulator's commands: ``simulate``, ``sim-report``, ``sim-dims``, ``make-data``,
+``gallery``."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import click
+
+
+@click.command()
+@click.option("--seq", type=int, required=True, help="Sequence number to write (17 -> 0017).")
+@click.option("--out", "root", type=click.Path(path_type=Path), required=True,
+              help="KITTI root to write (ROOT/training/...).")
+@click.option("--frames", "n_frames", type=click.IntRange(1), default=40, show_default=True)
+@click.option("--cars", type=click.IntRange(0), default=6, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--overwrite", is_flag=True, help="Replace an existing sequence of that number.")
+@click.option("--quiet", "-q", is_flag=True)
+def simulate(seq, root, n_frames, cars, seed, overwrite, quiet) -> None:
+    """Simulate a KITTI tracking sequence: HDL-64E scans of procedural cars, calib, ground-truth
+    labels, AB3DMOT-like tracker output and the true complete shape of every track."""
+    from kittishape import progress
+    from kittishape.sim.sequence import check_new_sequence, simulate_sequence
+
+    check_new_sequence(root, seq, overwrite)
+    with progress.bar(length=n_frames, label=f"simulating {seq:04d}", quiet=quiet) as bar:
+        rep = simulate_sequence(root, seq, n_frames, cars, seed, progress=lambda _f: bar.update(1))
+    click.echo(f"{rep.frames} scans, {rep.cars} cars, {rep.points_per_scan:.0f} points/scan, "
+               f"{rep.gt_rows} labels, {rep.tracker_rows} tracker rows in {rep.seconds:.1f} s "
+               f"({rep.frames / rep.seconds:.1f} scans/s) -> {root / 'training'}")
+
+
+@click.command("sim-report")
+@click.option("--real-root", type=click.Path(path_type=Path), required=True,
+              help="Real KITTI tracking root (e.g. ../shared/data/kitti/tracking).")
+@click.option("--real-seq", type=int, default=12, show_default=True)
+@click.option("--real-tracks", type=click.Path(path_type=Path), default=None,
+              help="Real AB3DMOT results (data_0 folder) for the tracker-error comparison.")
+@click.option("--real-frames", type=int, default=30, show_default=True)
+@click.option("--object-root", type=click.Path(path_type=Path), default=None,
+              help="KITTI object training folder (velodyne/, calib/, label_2/).")
+@click.option("--sim-root", type=click.Path(path_type=Path), default=None,
+              help="Simulated root [default: the embedded sequences].")
+@click.option("--sim-seq", type=int, default=17, show_default=True)
+def sim_report(real_root, real_seq, real_tracks, real_frames, object_root, sim_root, sim_seq
+               ) -> None:
+    """Realism of the simulator: points per car box vs distance, and tracker errors, for a
+    simulated sequence next to real KITTI."""
+    from kittishape.research.sim_report import sim_report as report
+
+    click.echo(report(real_root, real_seq, real_tracks, real_frames, object_root, sim_root,
+                      sim_seq))
+
+
+@click.command("sim-dims")
+@click.argument("label_dir", type=click.Path(path_type=Path, exists=True, file_okay=False))
+def sim_dims(label_dir) -> None:
+    """Fit the car dimension distribution to a KITTI label_02 folder (the simulator's source)."""
+    from kittishape.sim.dims import fit_kitti_dims
+
+    fit = fit_kitti_dims(label_dir)
+    click.echo(f"{fit['tracks']} Car tracks; per-track mean h w l [m]")
+    for k in ("mean", "std", "p01", "p99"):
+        click.echo(f"  {k:5s} " + " ".join(f"{v:.4f}" for v in fit[k]))
+    click.echo("  corr  " + " | ".join(" ".join(f"{v:.3f}" for v in row) for row in fit["corr"]))
+
+
+@click.command("make-data")
+@click.option("--out", type=click.Path(path_type=Path), default=Path("data_cache/simcars"),
+              show_default=True, help="Dataset folder (shards per split).")
+@click.option("--train", "n_train", type=click.IntRange(0), default=2048, show_default=True)
+@click.option("--val", "n_val", type=click.IntRange(0), default=128, show_default=True)
+@click.option("--test", "n_test", type=click.IntRange(0), default=256, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--workers", type=click.IntRange(1), default=os.cpu_count() or 1, show_default=True)
+@click.option("--dense", is_flag=True, help="Also store 16384-point ground truth.")
+@click.option("--quiet", "-q", is_flag=True)
+def make_data(out, n_train, n_val, n_test, seed, workers, dense, quiet) -> None:
+    """Generate the simulated training data: procedural cars, 16 lidar-like and 16 depth-view
+    partials each, 2048-point ground truth; sharded, resumable (existing shards are kept)."""
+    import time
+
+    from kittishape.datasets.simcars import write_dataset
+
+    t0 = time.perf_counter()
+    total = write_dataset(out, {"train": n_train, "val": n_val, "test": n_test}, seed, workers,
+                          dense, quiet)
+    dt = time.perf_counter() - t0
+    rate = f", {total / dt:.2f} shapes/s" if total else ""
+    click.echo(f"{total} shape(s) generated in {dt:.1f} s{rate} -> {out}")
+
+
+@click.command()
+@click.option("--out", type=click.Path(path_type=Path), default=Path("docs/gallery.png"),
+              show_default=True)
+@click.option("--count", type=click.IntRange(1), default=36, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+def gallery(out, count, seed) -> None:
+    """Render a gallery PNG of generated cars (3/4 views, wheels dark, mirrors red)."""
+    from kittishape.research.sim_report import write_gallery
+
+    click.echo(write_gallery(out, count, seed))

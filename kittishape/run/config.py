@@ -1,0 +1,110 @@
+"""What a run is: its settings (:class:`PipelineConfig`), their identity in the results folder,
+the weights they resolve to, and the method they build."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from kittishape.errors import UserError
+from kittishape.methods import CompletionMethod, capabilities, make_method, method_class
+from kittishape.methods import with_capability as _with
+from kittishape.tracking.frames import CropConfig
+
+AB3DMOT_CAR_THRESHOLD = 3.24  # AB3DMOT's own Car score threshold (PointRCNN detections)
+
+
+@dataclass
+class PipelineConfig:
+    """Everything that determines a run's outputs (written to ``config.json``)."""
+
+    seq: int
+    root: str
+    split: str = "training"
+    tracks: str | None = None  # None: <root>/<split>/tracker/data_0; "gt": label_02
+    out: str = "results"
+    method: str = "temporal"
+    weights: str | None = None  # None: the default weights (resolved: see resolve_weights)
+    batch_size: int = 2
+    min_score: float | None = None  # None: AB3DMOT's 3.24 for tracker files, none for gt
+    frames: tuple[int, int] | None = None
+    seed: int = 0
+    classes: tuple[str, ...] = ("Car",)
+    max_gap: int = 5
+    n_out: int = 2048
+    precision: str = "fp32"
+    offline: bool = False  # every frame's output draws on the whole tracklet (two passes)
+    pose_refine: bool = True  # temporal: ICP of each crop onto its coarse completion
+    crop: CropConfig = field(default_factory=CropConfig)
+
+    def identity(self, weights_sha256: str | None = None) -> dict[str, Any]:
+        """The settings two runs into the same folder must share.
+
+        ``weights`` is the SHA-256 of the weights file that ran (a network's only: the
+        content, so a moved file still matches and a changed ``$KITTISHAPE_WEIGHTS`` does not);
+        ``precision`` and ``batch_size`` count for a network only (batches run at a fixed
+        row count, so outputs are bit-exact for a given batch size whatever the batch-mates;
+        another batch size moves them by ~1e-7), ``pose_refine`` for a method that has it.
+        """
+        caps = capabilities(self.method)
+        d = asdict(self)
+        d.pop("out")
+        if not caps.network:  # the batch size changes the network's rounding, nothing else's
+            d.pop("batch_size")
+        d["weights"] = weights_sha256 if caps.network else None
+        d["precision"] = self.precision if caps.network else None
+        d["pose_refine"] = self.pose_refine if caps.pose_refine else None
+        d["frames"] = list(d["frames"]) if d["frames"] else None
+        d["classes"] = list(d["classes"])
+        return d
+
+    def min_score_for_tracks(self) -> float | None:
+        """The score filter that applies: :attr:`min_score`, else AB3DMOT's Car threshold for
+        tracker output and none for ``gt``."""
+        if self.min_score is None and str(self.tracks) != "gt":
+            return AB3DMOT_CAR_THRESHOLD
+        return self.min_score
+
+
+def resolve_weights(cfg: PipelineConfig) -> tuple[Path | None, str | None]:
+    """The weights file a network's run uses (absolute) and its SHA-256; (None, None) for a
+    method without a network."""
+    if not capabilities(cfg.method).network:
+        return None, None
+    path = (Path(cfg.weights) if cfg.weights else method_class(cfg.method).default_weights())
+    path = path.absolute()
+    return path, file_sha256(path)
+
+
+def file_sha256(path: Path) -> str | None:
+    """SHA-256 of a file; None if it cannot be read (loading it will say why)."""
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+    except OSError:
+        return None
+    return h.hexdigest()
+
+
+def load_method(cfg: PipelineConfig) -> CompletionMethod:
+    """Build the run's method (a network loads its weights)."""
+    w, _ = resolve_weights(cfg)
+    method = make_method(cfg.method, cfg.n_out, w, cfg.precision, batch_size=cfg.batch_size,
+                         pose_refine=cfg.pose_refine, offline=cfg.offline)
+    if cfg.offline and not method.capabilities.offline:
+        raise UserError(f"--offline: method '{cfg.method}' has no offline mode "
+                        f"({' and '.join(_with('offline'))} have)")
+    return method
+
+
+def resolved(cfg: PipelineConfig) -> dict[str, Any]:
+    """What the settings resolved to, for ``config.json``: the weights file and its SHA-256,
+    the precision (a network's), the input points."""
+    weights, sha = resolve_weights(cfg)
+    return {"weights": str(weights) if weights else None, "weights_sha256": sha,
+            "precision": cfg.precision if capabilities(cfg.method).network else None,
+            "n_points": cfg.crop.n_points}

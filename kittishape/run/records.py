@@ -1,0 +1,81 @@
+"""The record of one track at one frame (a row of ``frames.csv``) and a completed frame's PLYs.
+
+Statuses: ``ok`` (completed), ``too_few_points`` (crop below ``--min-points``), ``no_scan`` (no
+scan file for a tracked frame), ``bad_scan`` (the scan is unreadable or corrupt; ``reason``
+says why). The alignment columns: ``align_r*`` is the rotation vector [rad], ``align_t*`` the
+translation [normalised units], canonical = R · tracker_normalised + t.
+
+PLYs per completed frame, in ``TTTT/``: ``FFFFFF.ply`` (normalised canonical object frame),
+``FFFFFF_velo.ply`` (velodyne frame, refined pose), ``FFFFFF_obs.ply`` (the observed crop's
+distinct points, normalised tracker-box frame) and, with oxts, ``FFFFFF_world.ply``.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from kittishape.formats.kitti import Calib, TrackRow
+from kittishape.formats.ply import write_ply
+from kittishape.geometry.boxes import matrix_to_rotvec, rect_pose_to_box
+from kittishape.methods import Completion
+from kittishape.tracking.frames import NormalisedFrame
+from kittishape.tracking.tracklets import Tracklet
+
+FRAME_COLUMNS = [
+    "track_id", "tracklet", "type", "frame", "status", "n_points", "score", "h", "w", "l", "x",
+    "y", "z", "ry", "ref_x", "ref_y", "ref_z", "ref_ry", "align_rx", "align_ry", "align_rz",
+    "align_tx", "align_ty", "align_tz", "cd_gt_x1e4", "ply", "ply_velo", "reason",
+]
+STATUSES = ("ok", "too_few_points", "no_scan", "bad_scan")
+
+
+def record(tl: Tracklet, r: TrackRow, status: str, n: int, reason: str = "") -> dict:
+    """A frame's record before completion: the tracker's box, NaN for what is not known."""
+    return {
+        "track_id": tl.track_id, "tracklet": tl.key, "type": r.type, "frame": r.frame,
+        "status": status, "n_points": n, "score": r.score, "h": r.h, "w": r.w, "l": r.l,
+        "x": r.x, "y": r.y, "z": r.z, "ry": r.ry, "ref_x": math.nan, "ref_y": math.nan,
+        "ref_z": math.nan, "ref_ry": math.nan,
+        **{f"align_{c}": math.nan for c in ("rx", "ry", "rz", "tx", "ty", "tz")},
+        "cd_gt_x1e4": math.nan, "ply": "", "ply_velo": "", "reason": reason,
+    }
+
+
+def write_output(track_dir: Path, tl: Tracklet, nf: NormalisedFrame, comp: Completion,
+                 calib: Calib, ego: np.ndarray | None) -> tuple[dict, np.ndarray, np.ndarray]:
+    """Write a completed frame's PLYs into ``track_dir``; returns its record and the float32
+    points of the output and the observed crop (what the PLYs hold)."""
+    d = track_dir
+    name = f"{nf.frame:06d}"
+    points = np.ascontiguousarray(comp.points, dtype="<f4")
+    observed = np.ascontiguousarray(nf.observed, dtype="<f4")
+    write_ply(d / f"{name}.ply", points, ("kittishape normalised canonical object frame",))
+    write_ply(d / f"{name}_obs.ply", observed,
+              ("kittishape observed crop, normalised tracker-box frame",))
+    velo = nf.to_velo(comp.to_tracker_frame())
+    write_ply(d / f"{name}_velo.ply", velo, ("kittishape velodyne frame",))
+    if ego is not None and nf.frame < len(ego):
+        world = velo @ ego[nf.frame, :3, :3].T + ego[nf.frame, :3, 3]
+        write_ply(d / f"{name}_world.ply", world, ("kittishape world frame (oxts)",))
+    rec = record(tl, nf.row, "ok", nf.n_observed)
+    rec.update(refined_box(nf, comp, calib))
+    rv = matrix_to_rotvec(comp.rotation)
+    for k, axis in enumerate("xyz"):
+        rec[f"align_r{axis}"] = float(rv[k])
+        rec[f"align_t{axis}"] = float(comp.translation[k])
+    rec["ply"] = f"{d.name}/{name}.ply"
+    rec["ply_velo"] = f"{d.name}/{name}_velo.ply"
+    return rec, points, observed
+
+
+def refined_box(nf: NormalisedFrame, comp: Completion, calib: Calib) -> dict:
+    """Tracker box composed with the inverse of the predicted alignment (camera coords)."""
+    inv = np.eye(4)
+    inv[:3, :3] = comp.rotation.T
+    inv[:3, 3] = -nf.scale * (comp.rotation.T @ comp.translation)
+    rect_pose = calib.velo_to_rect @ nf.obj_to_velo @ inv
+    x, yc, z, ry = rect_pose_to_box(rect_pose)
+    return {"ref_x": x, "ref_y": yc + nf.row.h / 2, "ref_z": z, "ref_ry": ry}

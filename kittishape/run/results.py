@@ -1,0 +1,188 @@
+"""The results folder contract (``OUT/SSSS/``): what may be written where, and when a folder
+holds a run that this one may resume.
+
+- ``config.json`` is written first: the run's identity (:meth:`PipelineConfig.identity`), what
+  it resolved to and the method's own config. A rerun must have the same identity, or it is
+  refused (``--overwrite`` starts again); a folder that is not a kittishape run is refused too.
+- ``TTTT/track.json`` is written last for a tracklet and marks it finished: a rerun skips it
+  unless it is damaged or its PLYs are gone (then it is removed and done again).
+- ``run.json``: counts and timings of the last run (``complete: false`` and the error if it
+  stopped).
+
+Also here: finding the sequence folders of a results folder (``consistency``, ``report``).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kittishape.errors import UserError
+from kittishape.formats.atomic import atomic_write_text, remove_stale_temps
+from kittishape.formats.kitti import read_text
+from kittishape.tracking.tracklets import Tracklet
+
+
+class ResultsFolder:
+    """One sequence's results folder, ``out / SSSS``."""
+
+    def __init__(self, out_dir: Path) -> None:
+        self.out_dir = Path(out_dir)
+
+    def track_dir(self, t: Tracklet) -> Path:
+        """``TTTT`` (and the tracklet's suffix: ``TTTT.1`` after a gap) for tracklet ``t``."""
+        suffix = t.key[len(str(t.track_id)):]
+        return self.out_dir / f"{t.track_id:04d}{suffix}"
+
+    def prepare(self, identity: dict[str, Any], resolved: dict[str, Any],
+                method_config: dict[str, Any], batch_size: int, overwrite: bool) -> None:
+        """Check that the folder may take this run and write its ``config.json`` (see module
+        docstring); ``--overwrite`` removes what is there."""
+        out = self.out_dir
+        if out.exists() and not out.is_dir():
+            raise UserError(f"{out} is a file, not a results folder: remove it or choose "
+                            "another --out")
+        if out.is_dir() and overwrite:
+            try:
+                shutil.rmtree(out)
+            except OSError as e:
+                raise UserError(f"cannot remove {out} for --overwrite ({e.strerror or e})"
+                                ) from None
+        elif out.is_dir():
+            remove_stale_temps(out)  # left by a killed run; we hold the folder's lock
+        cfg_path = out / "config.json"
+        ident = json.loads(json.dumps(identity))
+        if cfg_path.is_file():
+            try:
+                old = json.loads(read_text(cfg_path, "run config"))["identity"]
+                if not isinstance(old, dict):
+                    raise TypeError
+            except (ValueError, KeyError, TypeError):
+                raise UserError(f"{cfg_path} is unreadable (corrupt?): pass --overwrite to "
+                                "start this sequence again, or choose another --out") from None
+            if old != ident:
+                diff = [_setting_change(k, old.get(k), ident[k])
+                        for k in sorted(ident) if old.get(k) != ident[k]]
+                raise UserError(
+                    f"{out} holds a run with other settings ({'; '.join(diff)}): "
+                    "pass --overwrite or choose another --out"
+                )
+        elif out.exists() and any(out.iterdir()):
+            raise UserError(f"{out} exists and is not a kittishape run: pass --overwrite")
+        atomic_write_text(cfg_path, json.dumps(
+            {"identity": ident, "resolved": resolved, "method_config": method_config,
+             "batch_size": batch_size}, indent=2, default=str))
+
+    def has_config(self) -> bool:
+        return (self.out_dir / "config.json").is_file()
+
+    def finished(self, t: Tracklet, warn) -> bool:
+        """True if ``t`` has a readable track.json whose PLYs exist; a damaged record is
+        removed (``warn`` says so) so that the tracklet is done again."""
+        p = self.track_dir(t) / "track.json"
+        if not p.is_file():
+            return False
+        recs = read_track_json(p)
+        problem = None
+        if recs is None:
+            problem = "is unreadable"
+        else:
+            missing = [r["ply"] for r in recs if r.get("status") == "ok"
+                       for f in (r.get("ply"), r.get("ply_velo"))
+                       if not f or not (self.out_dir / f).is_file()]
+            if missing:
+                problem = f"lists {len(missing)} missing PLY file(s)"
+        if problem is None:
+            return True
+        warn(f"{p} {problem}: tracklet {t.key} is completed again")
+        p.unlink(missing_ok=True)
+        return False
+
+    def write_track(self, t: Tracklet, recs: list[dict]) -> None:
+        """A finished tracklet's records, in frame order (the mark that it is finished)."""
+        recs.sort(key=lambda r: r["frame"])
+        atomic_write_text(self.track_dir(t) / "track.json", json.dumps(recs, default=_json_num))
+
+    def read_tracks(self, tracklets: list[Tracklet]) -> dict[str, list[dict]]:
+        """Every finished tracklet's records, by tracklet key (a damaged file: UserError)."""
+        by_tracklet: dict[str, list[dict]] = {}
+        for t in tracklets:
+            p = self.track_dir(t) / "track.json"
+            if p.is_file():
+                got = read_track_json(p)
+                if got is None:
+                    raise UserError(f"{p} is unreadable: rerun to complete tracklet {t.key} "
+                                    "again")
+                by_tracklet[t.key] = got
+        return by_tracklet
+
+    def write_run_json(self, info: dict[str, Any]) -> None:
+        atomic_write_text(self.out_dir / "run.json", json.dumps(info, indent=2))
+
+
+def read_track_json(p: Path) -> list[dict] | None:
+    """A tracklet's records, or None if the file is damaged."""
+    try:
+        recs = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(recs, list) or not all(
+            isinstance(r, dict) and {"frame", "status", "track_id", "tracklet"} <= r.keys()
+            for r in recs):
+        return None
+    for r in recs:  # records from before the type / reason columns
+        r.setdefault("type", "")
+        r.setdefault("reason", "")
+    return recs
+
+
+def _setting_change(key: str, was: Any, now: Any) -> str:
+    """``key``, with both values where they are short (a batch size, a seed: what to pass to
+    resume the old run); a long one (the weights' hash, a crop config) by its name alone."""
+    if all(isinstance(v, (int, float, str, bool, type(None))) and len(str(v)) <= 16
+           for v in (was, now)):
+        return f"{key} {was} there, {now} here"
+    return key
+
+
+def _json_num(v: Any) -> Any:
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    raise TypeError(type(v))
+
+
+# ------------------------------------------------------------------ finished runs on disk
+def sequence_dirs(rd: Path, seq: int | None) -> list[Path]:
+    """The finished sequence folders of a results folder (``results/raw``) or the folder itself
+    if it is one (``results/raw/0012``); ``seq`` picks one."""
+    if not rd.is_dir():
+        raise UserError(f"results folder not found: {rd}")
+    if (rd / "frames.csv").is_file():
+        return [rd]
+    if seq is not None:
+        sd = rd / f"{seq:04d}"
+        if not (sd / "frames.csv").is_file():
+            raise UserError(f"{sd}: no finished run of sequence {seq:04d}")
+        return [sd]
+    dirs = sorted(p for p in rd.iterdir() if (p / "frames.csv").is_file())
+    if not dirs:
+        raise UserError(f"{rd}: no finished kittishape run (no SSSS/frames.csv)")
+    return dirs
+
+
+def run_name(rd: Path, seq_dirs: list[Path], taken: dict) -> str:
+    """A results folder's method (from its config.json, else the folder's name), primed until
+    it is not in ``taken``."""
+    cfg = seq_dirs[0] / "config.json"
+    name = rd.name
+    try:
+        name = str(json.loads(cfg.read_text(encoding="utf-8"))["identity"]["method"])
+    except (OSError, ValueError, KeyError, TypeError):
+        pass  # no or a damaged config.json: the folder's name will do
+    while name in taken:
+        name = f"{name}'"
+    return name
