@@ -1,36 +1,38 @@
 """Run the completion pipeline from Python and read its results.
 
-    python examples/complete_sequence.py [KITTI_ROOT SEQ TRACKS]
+    python examples/complete_sequence.py [KITTI_ROOT SEQ TRACKS] [--out DIR] [--frames A:B]
 
-Without arguments it uses the embedded simulated sequence 0017 (generated on first use).
+Without a KITTI root it uses the embedded simulated sequence 0017 (generated on first use).
 """
 
 from __future__ import annotations
 
-import sys
+import argparse
 from pathlib import Path
 
-import pandas as pd
-
-from kittishape.metrics.consistency import format_summary, summarise
-from kittishape.run.pipeline import CompletionPipeline, PipelineConfig
-from kittishape.sim.embedded import embedded_root
+import kittishape as ks
 
 
-def main() -> None:
-    if len(sys.argv) == 4:
-        root, seq, tracks = Path(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("data", nargs="*", help="KITTI_ROOT SEQ TRACKS")
+    ap.add_argument("--out", type=Path, default=Path("results"), help="results folder")
+    ap.add_argument("--frames", default=None, help="only frames A..B-1 (A:B)")
+    args = ap.parse_args(argv)
+    if len(args.data) == 3:
+        root, seq, tracks = Path(args.data[0]), int(args.data[1]), args.data[2]
     else:
-        root, seq, tracks = embedded_root(17), 17, None
+        root, seq, tracks = ks.embedded_root(17), 17, None
+    frames = tuple(int(v) for v in args.frames.split(":")) if args.frames else None
     for method in ("temporal", "accumulate"):
-        cfg = PipelineConfig(seq=seq, root=str(root), tracks=tracks, method=method,
-                             out=f"results/example_{method}")
-        summary = CompletionPipeline(cfg, quiet=True).run()
-        frames = pd.read_csv(summary.out_dir / "frames.csv")
-        cons = pd.read_csv(summary.out_dir / "consistency.csv")
-        print(format_summary(summarise({method: cons})))
-        if frames.cd_gt_x1e4.notna().any():  # simulated data: accuracy against the true shape
-            print(f"  CD to the true shape x1e4: {frames.cd_gt_x1e4.mean():.2f}")
+        cfg = ks.PipelineConfig(seq=seq, root=str(root), tracks=tracks, method=method,
+                                frames=frames, out=str(args.out / f"example_{method}"))
+        summary = ks.run_sequence(cfg)
+        results = ks.read_results(summary.out_dir)
+        print(results.summary())
+        cd_gt = results.frames.cd_gt_x1e4
+        if cd_gt.notna().any():  # simulated data: accuracy against the true shape
+            print(f"  CD to the true shape x1e4: {cd_gt.mean():.2f}")
 
 
 if __name__ == "__main__":

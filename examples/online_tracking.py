@@ -1,33 +1,36 @@
 """Online use inside a tracker or SLAM loop: one call per frame, many tracks batched.
 
-Each track keeps a `TrackState` (GRU memory + window); each frame, the crops of all live tracks
-go through the network in one batch and every track gets its completed shape and a refined pose.
+Each track keeps a state (the network's `TrackState`: GRU memory + window); each frame, the
+crops of all live tracks go through the network in one batch and every track gets its completed
+shape and a refined pose.
 
-    python examples/online_tracking.py
+    python examples/online_tracking.py [--frames N]
 """
 
 from __future__ import annotations
 
+import argparse
+
 import numpy as np
 
-from kittishape.datasets.kitti_tracking import KittiTrackingSequence
-from kittishape.methods.temporal import TemporalMethod
-from kittishape.sim.embedded import embedded_root
-from kittishape.tracking.frames import CropConfig, normalise_frame
-from kittishape.tracking.tracklets import build_tracklets
+import kittishape as ks
 
 
-def main() -> None:
-    seq = KittiTrackingSequence(embedded_root(17), "training", 17)
-    tracklets = build_tracklets(seq.tracks(None), min_score=3.24)
-    method = TemporalMethod.from_weights()  # the shipped weights
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=None, help="only the first N frames")
+    args = ap.parse_args(argv)
+    seq = ks.KittiTrackingSequence(ks.embedded_root(17), "training", 17)
+    tracklets = ks.build_tracklets(seq.tracks(None), min_score=ks.AB3DMOT_CAR_THRESHOLD)
+    method = ks.TemporalMethod.from_weights()  # the shipped weights
     states = {t.key: method.new_state(0) for t in tracklets}
     rows = {(t.key, r.frame): r for t in tracklets for r in t.rows}
     rng = np.random.default_rng(0)
-    for frame in seq.scan_frames:
+    for frame in seq.scan_frames[:args.frames]:
         scan = seq.scan(frame)[:, :3]
         live = [(key, r) for (key, f), r in rows.items() if f == frame]
-        frames = [normalise_frame(scan, r, seq.calib, CropConfig(), key, rng) for key, r in live]
+        frames = [ks.normalise_frame(scan, r, seq.calib, ks.CropConfig(), key, rng)
+                  for key, r in live]
         frames = [f for f in frames if len(f.points)]
         if not frames:
             continue

@@ -102,3 +102,13 @@ def note(msg: str) -> None:
         b = _active[-1]
         b._last_line = None  # click redraws only a changed line
         b.render_progress()
+
+
+Say = Callable[[str, str], None]  # a message sink: say(kind, message), kind note / warning / error
+
+
+def print_message(kind: str, msg: str) -> None:
+    """The default message sink, on stderr and bar-aware: notes as they are, warnings and
+    errors (a failed sequence) prefixed."""
+    prefix = {"warning": "kittishape: warning: ", "error": "kittishape: "}.get(kind, "")
+    note(prefix + msg)

@@ -8,6 +8,8 @@ import pytest
 import torch
 
 import kittishape.neighbours.search as nn_np
+import kittishape.neighbours.tree as tree_mod
+import kittishape.neighbours.xy as xy_mod
 import kittishape.ops.knn as knn_mod
 from kittishape.datasets.simcars import draw_disturbance
 from kittishape.native import fps_kernel, nn_kernel
@@ -89,7 +91,7 @@ def test_knn_equals_brute_force(path, name, k):
 def test_knn_at_the_network_shape():
     """The refiner's graph: 2048 × 2048, k = 9, through the tree path (the default there)."""
     p = torch.cat([car(1, 2048, 7), lifted(car(1, 2048, 8), 200, 2)])
-    assert knn_mod._use_tree(p, p)
+    assert knn_mod.use_tree(p, p)
     assert torch.equal(knn_indices(p, p, 9), knn_indices_naive(p, p, 9))
 
 
@@ -176,7 +178,7 @@ def test_nn_sq_dist_and_chamfer_equal_brute_force(path, name):
 @pytest.mark.parametrize("n", [1792, 2048])
 def test_chamfer_at_the_training_shape(n):
     a, b = car(2, n, 17), car(2, 2048, 18)
-    assert knn_mod._use_tree(a, b)
+    assert knn_mod.use_tree(a, b)
     torch.testing.assert_close(chamfer_distance(a, b), chamfer_distance_naive(a, b),
                                rtol=1e-4, atol=0)
     assert chamfer_np(a[0].double().numpy(), b[0].double().numpy()) == pytest.approx(
@@ -275,7 +277,7 @@ def test_neighbour_kernel_on_awkward_clouds(seed, monkeypatch):
             if k > m:
                 continue
             idx, key = nn_np.knn_np(q, r, k)
-            want_i, want_k = knn_mod._knn_dense(qt, rt, k)
+            want_i, want_k = knn_mod.knn_dense(qt, rt, k)
             assert np.array_equal(idx, want_i.numpy()) and np.array_equal(key, want_k.numpy())
         scale = float(np.ptp(r)) or 1.0
         for radius in (1e-3 * scale, 0.1 * scale, 0.7 * scale):
@@ -307,7 +309,7 @@ NN1 = pytest.mark.skipif(nn_kernel is None, reason="the neighbour kernel is not 
 def brute_nn_sq(q: np.ndarray, r: np.ndarray) -> np.ndarray:
     """Every pair's key by the tie rule's arithmetic, the smallest per query (NumPy; 256
     queries at a time)."""
-    return np.concatenate([np.min(nn_np._keys_np(q[i:i + 256, None, :], r[None, :, :]), axis=1)
+    return np.concatenate([np.min(tree_mod.keys_np(q[i:i + 256, None, :], r[None, :, :]), axis=1)
                            for i in range(0, len(q), 256)] or [np.zeros(0)])
 
 
@@ -464,18 +466,18 @@ def test_within_xy_equals_brute_force(seed):
         centres[b - 1, 0] = np.nan
         reach2[1] = np.inf
     for native in (True, False):
-        if native and not nn_np.native_within_xy():
+        if native and not xy_mod.native_within_xy():
             continue
-        saved, nn_np._NATIVE = nn_np._NATIVE, native
+        saved, xy_mod._NATIVE = xy_mod._NATIVE, native
         try:
-            got = nn_np.within_xy(pts, centres, reach2)
+            got = xy_mod.within_xy(pts, centres, reach2)
         finally:
-            nn_np._NATIVE = saved
+            xy_mod._NATIVE = saved
         want = brute_within_xy(pts, centres, reach2)
         assert len(got) == b and all(np.array_equal(g, w) for g, w in zip(got, want))
     if n and b > 4:
         assert len(got[1]) == n - 1 and 1 in got[0] and len(got[2]) == len(got[3]) == 0
-    assert nn_np.within_xy(pts, np.zeros((0, 2)), np.zeros(0)) == []
+    assert xy_mod.within_xy(pts, np.zeros((0, 2)), np.zeros(0)) == []
 
 
 @pytest.mark.parametrize("name", list(NN1_CLOUDS))
@@ -497,7 +499,7 @@ def test_clouds_give_nn_sq_and_chamfer_values(name):
 
 
 def test_within_xy_kernel_arguments():
-    if not nn_np.native_within_xy():
+    if not xy_mod.native_within_xy():
         pytest.skip("the neighbour kernel is not built")
     pts = np.zeros((4, 3), np.float32)
     with pytest.raises(ValueError, match="buffer sizes"):

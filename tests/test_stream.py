@@ -14,7 +14,7 @@ import pytest
 from click.testing import CliRunner
 from kittishape.cli.main import cli
 
-import kittishape.neighbours.search as nn_np
+import kittishape.neighbours.xy as xy_mod
 from kittishape.formats.kitti import TrackRow
 from kittishape.metrics.consistency import consistency_table
 from kittishape.metrics.fidelity import fidelity_table
@@ -153,9 +153,9 @@ def test_crop_boxes_equal_crop_box(native, monkeypatch):
     box's crop_box, bit for bit: a (N, 4) scan, overlapping boxes, boxes off the scan, one box."""
     from kittishape.formats.kitti import Calib
 
-    if native and not nn_np.native_within_xy():
+    if native and not xy_mod.native_within_xy():
         pytest.skip("the neighbour kernel is not built")
-    monkeypatch.setattr(nn_np, "_NATIVE", native)
+    monkeypatch.setattr(xy_mod, "_NATIVE", native)
     rng = np.random.default_rng(1)
     scan = np.concatenate([rng.uniform(-30, 30, (30000, 4)), rng.normal(0, 4, (6000, 4))]
                           ).astype(np.float32)

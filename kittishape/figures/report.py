@@ -19,29 +19,25 @@ panels and the per-frame figures are still drawn and the bird's-eye panels say w
 
 from __future__ import annotations
 
-import json
-import math
-from dataclasses import dataclass, field
-from functools import cached_property
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
 from kittishape.errors import UserError
+from kittishape.figures.panels import (
+    COMPLETED,
+    OBSERVED,
+    bev_box,
+    bev_zoom,
+    empty,
+    fmt,
+    metrics_panels,
+    offset_panel,
+    pick,
+    shape_axes,
+)
 from kittishape.figures.render import DPI, new_figure
-from kittishape.formats.kitti import TrackRow
-from kittishape.formats.ply import read_ply
-from kittishape.geometry.boxes import object_to_velo, transform
-from kittishape.metrics.consistency import consistency_table
-from kittishape.metrics.fidelity import alignment_of, fidelity_table, obs_name, read_frames
-
-# colours used in every figure
-OBSERVED = "crimson"
-COMPLETED = "steelblue"
-TRACKER = "darkorange"
-REFINED = "forestgreen"
-SCAN = "0.6"
+from kittishape.figures.run_data import RunData
 
 # figure geometry (inches): the PNG is exactly these times DPI
 TRACK_WIDTH, TRACK_ROW, TRACK_METRICS = 17.0, 2.3, 5.6
@@ -66,311 +62,30 @@ def compare_figure_size(n_runs: int, n_frames: int, truth: bool) -> tuple[int, i
     return round(w * DPI), round((COMPARE_ROW * n_frames + COMPARE_METRICS + 0.5) * DPI)
 
 
-# ------------------------------------------------------------------------------------ data
-@dataclass
-class RunData:
-    """One finished sequence of one run (``OUT/SSSS``), read lazily."""
-
-    seq_dir: Path
-    label: str = ""
-    notes: list[str] = field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        self.seq_dir = Path(self.seq_dir)
-        if not self.seq_dir.is_dir():
-            raise UserError(f"results folder not found: {self.seq_dir}")
-        self.frames = read_frames(self.seq_dir)
-        self.frames["tracklet"] = self.frames["tracklet"].astype(str)
-        if not self.label:
-            self.label = self.method
-
-    @cached_property
-    def config(self) -> dict:
-        p = self.seq_dir / "config.json"
-        return json.loads(p.read_text()) if p.is_file() else {}
-
-    @property
-    def identity(self) -> dict:
-        return self.config.get("identity", {})
-
-    @property
-    def method(self) -> str:
-        return str(self.identity.get("method", self.seq_dir.parent.name))
-
-    @property
-    def seq_name(self) -> str:
-        return self.seq_dir.name
-
-    @cached_property
-    def fidelity(self) -> pd.DataFrame:
-        t, note = fidelity_table(self.seq_dir, self.frames)
-        if note:
-            self.notes.append(note)
-        t["tracklet"] = t["tracklet"].astype(str)
-        return t
-
-    @cached_property
-    def consistency(self) -> pd.DataFrame:
-        p = self.seq_dir / "consistency.csv"
-        t = (pd.read_csv(p, dtype={"tracklet": str}) if p.is_file()
-             else consistency_table(self.seq_dir, self.frames))
-        t["tracklet"] = t["tracklet"].astype(str)
-        return t
-
-    @cached_property
-    def sequence(self):
-        """The dataset's sequence (scans, calib, true shapes), or None with a note."""
-        from kittishape.datasets.kitti_tracking import KittiTrackingSequence
-
-        ident = self.identity
-        if "root" not in ident:
-            self.notes.append(f"{self.seq_dir}: no config.json: bird's-eye views left empty")
-            return None
-        try:
-            return KittiTrackingSequence(Path(ident["root"]), ident.get("split", "training"),
-                                         int(ident["seq"]))
-        except UserError as e:
-            self.notes.append(f"{self.seq_dir}: dataset not readable ({e}): bird's-eye views "
-                              "left empty")
-            return None
-
-    # ---------------------------------------------------------------------- per row
-    def rows_of(self, track: str) -> pd.DataFrame:
-        """Every frames.csv row of a track id (all its tracklets) or of one tracklet key."""
-        f, key = self.frames, str(track)
-        sel = f[f.tracklet == key]
-        if sel.empty and key.isdigit():
-            sel = f[f.track_id == int(key)]
-        if sel.empty:
-            ids = ", ".join(sorted(set(f[f.status == "ok"].tracklet)))
-            raise UserError(f"{self.seq_dir}: no track {track} (completed: {ids or 'none'})")
-        return sel.sort_values("frame")
-
-    def output(self, row) -> np.ndarray:
-        """(M, 3) completed shape, canonical normalised frame."""
-        return read_ply(self.seq_dir / str(row.ply)).astype(np.float64)
-
-    def output_velo(self, row) -> np.ndarray:
-        return read_ply(self.seq_dir / str(row.ply_velo)).astype(np.float64)
-
-    def observed(self, row) -> np.ndarray | None:
-        """(n, 3) observed crop in the tracker box's normalised frame, or None (older run)."""
-        p = self.seq_dir / obs_name(str(row.ply))
-        return read_ply(p).astype(np.float64) if p.is_file() else None
-
-    @staticmethod
-    def aligned(obs: np.ndarray, row) -> np.ndarray:
-        """Tracker normalised frame → canonical: R · q + t (the method's alignment)."""
-        from kittishape.geometry.boxes import rotvec_to_matrix
-
-        rv, t = alignment_of(row)
-        return obs @ rotvec_to_matrix(rv).T + t
-
-    def truth(self, row) -> np.ndarray | None:
-        """(2048, 3) true shape in the normalised frame (simulated data), else None."""
-        seq = self.sequence
-        g = seq.ground_truth_shape(int(row.track_id)) if seq is not None else None
-        return None if g is None else g / _diag(row)
-
-    def box_to_velo(self, row, refined: bool) -> np.ndarray | None:
-        """(4, 4) metric object frame → velodyne of the tracker (or refined) box, or None."""
-        seq = self.sequence
-        if seq is None:
-            return None
-        if refined and not np.isfinite(row.ref_x):
-            return None
-        vals = (row.ref_x, row.ref_y, row.ref_z, row.ref_ry) if refined else (
-            row.x, row.y, row.z, row.ry)
-        tr = TrackRow(int(row.frame), int(row.track_id), "Car", row.h, row.w, row.l, *vals)
-        return object_to_velo(tr, seq.calib)
 
 
-def _diag(row) -> float:
-    return math.sqrt(row.h**2 + row.w**2 + row.l**2)
 
 
-def _pick(frames: list[int], n: int) -> list[int]:
-    """``n`` frames spread evenly over ``frames`` (all of them if fewer)."""
-    if len(frames) <= n:
-        return list(frames)
-    idx = np.round(np.linspace(0, len(frames) - 1, n)).astype(int)
-    return [frames[i] for i in idx]
 
 
-# ------------------------------------------------------------------------------ drawing
-def _box_outline(ax, row, dims: str, **kw) -> None:
-    """The tracker box in its normalised frame: ``dims`` "xz" (side) or "xy" (top)."""
-    d = _diag(row)
-    half = {"x": row.l / 2 / d, "y": row.w / 2 / d, "z": row.h / 2 / d}
-    a, b = half[dims[0]], half[dims[1]]
-    ax.plot([-a, a, a, -a, -a], [-b, -b, b, b, -b], **{"color": "0.5", "lw": 0.8, "ls": "--",
-                                                       **kw})
 
 
-def _bev_box(ax, o2v: np.ndarray, row, **kw) -> None:
-    """A box's footprint (and heading) in the velodyne x-y plane."""
-    l, w = row.l / 2, row.w / 2
-    c = np.array([[l, w, 0], [l, -w, 0], [-l, -w, 0], [-l, w, 0], [l, w, 0]])
-    p = transform(c, o2v)
-    ax.plot(p[:, 0], p[:, 1], **kw)
-    h = transform(np.array([[0.0, 0, 0], [l, 0, 0]]), o2v)
-    ax.plot(h[:, 0], h[:, 1], **{**kw, "label": None})
 
 
-def _shape_axes(ax, pts: np.ndarray, dims: str, row, title: str, color: str, size: float,
-                over: np.ndarray | None = None) -> None:
-    i, j = "xyz".index(dims[0]), "xyz".index(dims[1])
-    _box_outline(ax, row, dims)
-    if len(pts):
-        ax.scatter(pts[:, i], pts[:, j], s=size, c=color, lw=0, alpha=0.7)
-    if over is not None and len(over):
-        ax.scatter(over[:, i], over[:, j], s=2.5, c=OBSERVED, lw=0)
-    ax.set_xlim(-0.56, 0.56)
-    ax.set_ylim(*((-0.26, 0.26) if dims[1] == "z" else (-0.3, 0.3)))
-    ax.set_aspect("equal")
-    names = {"x": "x (heading)", "y": "y (left)", "z": "z (up)"}
-    ax.set_xlabel(f"{names[dims[0]]}, / box diagonal", fontsize=7)
-    ax.set_ylabel(f"{names[dims[1]]}", fontsize=7)
-    ax.tick_params(labelsize=6)
-    ax.set_title(title, fontsize=8)
 
 
-def _empty(ax, text: str) -> None:
-    ax.text(0.5, 0.5, text, ha="center", va="center", fontsize=8, wrap=True,
-            transform=ax.transAxes, color="0.3")
-    ax.set_xticks([])
-    ax.set_yticks([])
 
 
-def _fmt(v: float, digits: int = 2) -> str:
-    return "–" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
 
 
-def _bev_zoom(ax, run: RunData, row, title: str, scan: np.ndarray | None = None,
-              legend: bool = False, reach: float = 1.2) -> None:
-    """Bird's-eye view around one box (velodyne frame, metres): scan, crop, output, boxes."""
-    o2v = run.box_to_velo(row, refined=False)
-    if o2v is None:
-        _empty(ax, "bird's-eye view needs the dataset's calib\n(see the note on stderr)")
-        ax.set_title(title, fontsize=8)
-        return
-    c = o2v[:2, 3]
-    r = row.l / 2 + reach
-    if scan is not None:
-        near = scan[(np.abs(scan[:, 0] - c[0]) < r) & (np.abs(scan[:, 1] - c[1]) < r)]
-        ax.scatter(near[:, 0], near[:, 1], s=1, c=SCAN, lw=0, label="scan")
-    out = run.output_velo(row)
-    ax.scatter(out[:, 0], out[:, 1], s=1, c=COMPLETED, lw=0, alpha=0.6, label="completed")
-    obs = run.observed(row)
-    if obs is not None and len(obs):
-        ov = transform(obs * _diag(row), o2v)
-        ax.scatter(ov[:, 0], ov[:, 1], s=3, c=OBSERVED, lw=0, label="observed")
-    _bev_box(ax, o2v, row, color=TRACKER, lw=1.2, ls="--", label="tracker box")
-    ref = run.box_to_velo(row, refined=True)
-    if ref is not None:
-        _bev_box(ax, ref, row, color=REFINED, lw=1.2, label="refined box")
-    ax.set_xlim(c[0] - r, c[0] + r)
-    ax.set_ylim(c[1] - r, c[1] + r)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m] (forward)", fontsize=7)
-    ax.set_ylabel("y [m] (left)", fontsize=7)
-    ax.tick_params(labelsize=6)
-    ax.set_title(title, fontsize=8)
-    if legend:
-        ax.legend(fontsize=6, loc="upper right", markerscale=4, framealpha=0.8)
 
 
-def _metric(ax, title: str, ylabel: str, marks: list[int], log: bool = False) -> None:
-    ax.set_title(title, fontsize=9)
-    ax.set_xlabel("frame", fontsize=8)
-    ax.set_ylabel(ylabel, fontsize=8)
-    ax.tick_params(labelsize=7)
-    ax.grid(alpha=0.3, which="both")
-    for f in marks:
-        ax.axvline(f, color="0.7", ls=":", lw=0.8)
-    if log:
-        from matplotlib.ticker import FuncFormatter, NullFormatter
-
-        ax.set_yscale("log")
-        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
-        ax.yaxis.set_minor_formatter(NullFormatter())
 
 
-def _spans_decades(v) -> bool:
-    """All finite values positive and spread over more than a factor 20 (log axis)."""
-    v = np.asarray(v, float)
-    v = v[np.isfinite(v)]
-    return bool(len(v) and (v > 0).all() and v.max() > 20 * v.min())
 
 
-def _metrics_panels(axs, runs: list[RunData], track: str, marks: list[int],
-                    with_counts: bool) -> None:
-    """Per-frame figures of one track for one or more runs, one line per run."""
-    axs = list(axs)
-    multi = len(runs) > 1
-    if with_counts:
-        ax = axs.pop(0)
-        rows = runs[0].rows_of(track)
-        ok = rows[rows.status == "ok"]
-        few = rows[rows.status == "too_few_points"]
-        ax.plot(ok.frame, ok.n_points, "o-", ms=3, color="0.3", label="completed")
-        if len(few):
-            ax.plot(few.frame, few.n_points, "x", color=OBSERVED, label="too few: skipped")
-            ax.legend(fontsize=7)
-        _metric(ax, "points observed in the crop", "points", marks)
-    panels = [("consistency: CD between consecutive outputs", "CD ×10⁴"),
-              ("fidelity: observed crop → output", "mean sq. NN dist. ×10⁴"),
-              ("future fidelity: crop of frame t+5 → output of t", "mean sq. NN dist. ×10⁴"),
-              ("CD to ground truth (simulated data)", "CD ×10⁴")]
-    for (title, ylabel), ax in zip(panels, axs):
-        drawn, logs = False, []
-        for k, run in enumerate(runs):
-            color = f"C{k}" if multi else COMPLETED
-            rows = run.rows_of(track)
-            keys = set(rows.tracklet)
-            if title.startswith("consistency"):
-                c = run.consistency[run.consistency.tracklet.isin(keys)]
-                x, y = c.frame_b.to_numpy(), c.cd_x1e4.to_numpy()
-            elif title.startswith("CD to ground truth"):
-                ok = rows[rows.status == "ok"]
-                x, y = ok.frame.to_numpy(), ok.cd_gt_x1e4.to_numpy(float)
-            else:
-                fd = run.fidelity[run.fidelity.tracklet.isin(keys)]
-                col = "fidelity_x1e4" if title.startswith("fidelity") else "future_fidelity_x1e4"
-                x, y = fd.frame.to_numpy(), fd[col].to_numpy(float)
-            if np.isfinite(y).any():
-                ax.plot(x, y, "o-", ms=3, color=color,
-                        label=f"{run.label} (mean {_fmt(np.nanmean(y))})")
-                drawn = True
-                logs.append(y)
-        if drawn:
-            _metric(ax, title, ylabel, marks, log=_spans_decades(np.concatenate(logs)))
-            ax.legend(fontsize=7)
-        else:
-            why = ("no ground truth (real data)" if "truth" in title else
-                   "no observed crops in this run\n(made before *_obs.ply were written)"
-                   if "fidelity" in title else "no consecutive pair")
-            _empty(ax, why)
-            ax.set_title(title, fontsize=9)
-    return axs[len(panels):]
 
 
-def _offset_panel(ax, run: RunData, track: str, marks: list[int]) -> None:
-    """Refined box − tracker box: BEV centre offset (cm) and yaw change (degrees)."""
-    ok = run.rows_of(track)
-    ok = ok[ok.status == "ok"]
-    # camera frame: x right, z forward; bottom centres share y up to the (tiny) pitch residual
-    dxy = 100 * np.hypot(ok.ref_x - ok.x, ok.ref_z - ok.z)
-    dyaw = np.degrees(np.angle(np.exp(1j * (ok.ref_ry - ok.ry))))
-    ax.plot(ok.frame, dxy, "o-", ms=3, color=REFINED, label="centre offset (bird's-eye) [cm]")
-    ax2 = ax.twinx()
-    ax2.plot(ok.frame, dyaw, "s--", ms=3, color=TRACKER, label="yaw change [deg]")
-    ax2.set_ylabel("yaw change [deg]", fontsize=8)
-    ax2.tick_params(labelsize=7)
-    _metric(ax, "refined box − tracker box", "centre offset [cm]", marks)
-    h1, l1 = ax.get_legend_handles_labels()
-    h2, l2 = ax2.get_legend_handles_labels()
-    ax.legend(h1 + h2, l1 + l2, fontsize=7)
 
 
 # ------------------------------------------------------------------------------- figures
@@ -381,7 +96,7 @@ def track_figure(run: RunData, track: str, n_frames: int = 5):
     ok = rows[rows.status == "ok"]
     if ok.empty:
         raise UserError(f"{run.seq_dir}: track {track} has no completed frame")
-    sel = _pick(list(ok.frame), n_frames)
+    sel = pick(list(ok.frame), n_frames)
     by_frame = {int(r.frame): r for r in ok.itertuples()}
     fig = new_figure(TRACK_WIDTH, TRACK_ROW * len(sel) + TRACK_METRICS)
     top, bottom = fig.subfigures(2, 1, height_ratios=[TRACK_ROW * len(sel), TRACK_METRICS])
@@ -399,27 +114,27 @@ def track_figure(run: RunData, track: str, n_frames: int = 5):
         out = run.output(r)
         aligned = run.aligned(obs, r) if obs is not None else None
         fr = fid.loc[(str(r.tracklet), f)] if (str(r.tracklet), f) in fid.index else None
-        fval = _fmt(fr.fidelity_x1e4) if fr is not None else "–"
-        fut = _fmt(fr.future_fidelity_x1e4) if fr is not None else "–"
-        gt = f", CD to truth {_fmt(r.cd_gt_x1e4)}" if np.isfinite(r.cd_gt_x1e4) else ""
+        fval = fmt(fr.fidelity_x1e4) if fr is not None else "–"
+        fut = fmt(fr.future_fidelity_x1e4) if fr is not None else "–"
+        gt = f", CD to truth {fmt(r.cd_gt_x1e4)}" if np.isfinite(r.cd_gt_x1e4) else ""
         head = f"frame {f}"
         for k, dims in enumerate(("xz", "xy")):
             view = "side" if dims == "xz" else "top"
             if obs is None:
-                _empty(axes[i, 2 * k], "no observed crop in this run")
+                empty(axes[i, 2 * k], "no observed crop in this run")
             else:
-                _shape_axes(axes[i, 2 * k], obs, dims, r,
+                shape_axes(axes[i, 2 * k], obs, dims, r,
                             f"{head}: observed crop, {view} ({len(obs)} points)", OBSERVED, 6)
-            _shape_axes(axes[i, 2 * k + 1], out, dims, r,
+            shape_axes(axes[i, 2 * k + 1], out, dims, r,
                         f"{head}: completed, {view}" + (f" (fidelity {fval}, future {fut}{gt})"
                                                         if k == 0 else " + crop aligned"),
                         COMPLETED, 1, over=aligned)
         scan = seq.scan(f)[:, :3] if seq is not None and f in set(seq.scan_frames) else None
-        _bev_zoom(axes[i, 4], run, r, f"{head}: bird's-eye view", scan,
+        bev_zoom(axes[i, 4], run, r, f"{head}: bird's-eye view", scan,
                   legend=i == 0)
     m = bottom.subplots(2, 3)
-    rest = _metrics_panels(m.ravel(), [run], track, sel, with_counts=True)
-    _offset_panel(rest[0], run, track, sel)
+    rest = metrics_panels(m.ravel(), [run], track, sel, with_counts=True)
+    offset_panel(rest[0], run, track, sel)
     return fig
 
 
@@ -458,15 +173,15 @@ def scene_figure(run: RunData, frame: int | None = None, max_zooms: int = 6):
         color = f"C{k % 10}"
         out = run.output_velo(r)
         key = (str(r.tracklet), frame)
-        fv = _fmt(fid.loc[key].fidelity_x1e4) if key in fid.index else "–"
+        fv = fmt(fid.loc[key].fidelity_x1e4) if key in fid.index else "–"
         ax.scatter(out[:, 0], out[:, 1], s=1.5, c=color, lw=0, zorder=3,
                    label=f"{r.tracklet}: {int(r.n_points)} pts, fidelity {fv}")
         centres.append(out.mean(axis=0)[:2])
         if o2v is not None:
-            _bev_box(ax, o2v, r, color="black", lw=0.9, ls="--", zorder=4)
+            bev_box(ax, o2v, r, color="black", lw=0.9, ls="--", zorder=4)
             ref = run.box_to_velo(r, refined=True)
             if ref is not None:
-                _bev_box(ax, ref, r, color=color, lw=1.3, zorder=4)
+                bev_box(ax, ref, r, color=color, lw=1.3, zorder=4)
         ax.annotate(str(r.tracklet), centres[-1], xytext=(6, 6), textcoords="offset points",
                     fontsize=8, color=color, weight="bold", zorder=5)
     c = np.array(centres)
@@ -504,8 +219,8 @@ def scene_figure(run: RunData, frame: int | None = None, max_zooms: int = 6):
     for k, r in enumerate(list(ok.itertuples())[:n_zoom]):
         zax = fig.add_subplot(gs[k // zcols, 1 + k % zcols])
         key = (str(r.tracklet), frame)
-        fv = _fmt(fid.loc[key].fidelity_x1e4) if key in fid.index else "–"
-        _bev_zoom(zax, run, r, f"{r.tracklet}: {int(r.n_points)} pts, fidelity {fv}", scan,
+        fv = fmt(fid.loc[key].fidelity_x1e4) if key in fid.index else "–"
+        bev_zoom(zax, run, r, f"{r.tracklet}: {int(r.n_points)} pts, fidelity {fv}", scan,
                   legend=k == 0)
         for s in zax.spines.values():
             s.set_edgecolor(f"C{k % 10}")
@@ -525,7 +240,7 @@ def compare_figure(runs: list[RunData], track: str | None = None, n_frames: int 
     common = sorted(set.intersection(*(set(o) for o in oks)))
     if not common:
         raise UserError(f"track {track}: no frame completed by every run")
-    sel = _pick(common, n_frames)
+    sel = pick(common, n_frames)
     truth = any(runs[0].truth(oks[0][f]) is not None for f in sel[:1])
     w, h = compare_figure_size(len(runs), len(sel), truth)
     fig = new_figure(w / DPI, h / DPI)
@@ -539,9 +254,9 @@ def compare_figure(runs: list[RunData], track: str | None = None, n_frames: int 
         keys = set(run.rows_of(track).tracklet)
         fd = run.fidelity[run.fidelity.tracklet.isin(keys)]
         cons = run.consistency[run.consistency.tracklet.isin(keys)]
-        groups[j].suptitle(f"{run.label}: fidelity {_fmt(fd.fidelity_x1e4.mean())}, "
-                           f"future {_fmt(fd.future_fidelity_x1e4.mean())}, "
-                           f"consistency {_fmt(cons.cd_x1e4.mean())}", fontsize=9,
+        groups[j].suptitle(f"{run.label}: fidelity {fmt(fd.fidelity_x1e4.mean())}, "
+                           f"future {fmt(fd.future_fidelity_x1e4.mean())}, "
+                           f"consistency {fmt(cons.cd_x1e4.mean())}", fontsize=9,
                            weight="bold")
         axes = groups[j].subplots(len(sel), 2, squeeze=False)
         for i, f in enumerate(sel):
@@ -550,7 +265,7 @@ def compare_figure(runs: list[RunData], track: str | None = None, n_frames: int 
             aligned = run.aligned(obs, r) if obs is not None else None
             out = run.output(r)
             for k, dims in enumerate(("xz", "xy")):
-                _shape_axes(axes[i, k], out, dims, r, f"frame {f}, {('side', 'top')[k]}",
+                shape_axes(axes[i, k], out, dims, r, f"frame {f}, {('side', 'top')[k]}",
                             COMPLETED, 1, over=aligned)
     if truth:
         groups[-1].suptitle("ground truth (simulated)", fontsize=9, weight="bold")
@@ -559,10 +274,10 @@ def compare_figure(runs: list[RunData], track: str | None = None, n_frames: int 
             r = oks[0][f]
             g = runs[0].truth(r)
             for k, dims in enumerate(("xz", "xy")):
-                _shape_axes(axes[i, k], g if g is not None else np.zeros((0, 3)), dims, r,
+                shape_axes(axes[i, k], g if g is not None else np.zeros((0, 3)), dims, r,
                             f"frame {f}, {('side', 'top')[k]}", "0.35", 1)
     m = bottom.subplots(1, 4)
-    _metrics_panels(m, runs, track, sel, with_counts=False)
+    metrics_panels(m, runs, track, sel, with_counts=False)
     return fig
 
 

@@ -13,9 +13,10 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
-#include <pthread.h>
 #include <stdint.h>
 #include <stdlib.h>
+
+#include "threads.h"
 
 #if defined(__SSE2__)
 #include <emmintrin.h>
@@ -184,9 +185,7 @@ static PyObject *fps(PyObject *self, PyObject *args)
     if (!PyArg_ParseTuple(args, "y*nnnnw*|i", &pts, &b, &n, &k, &start, &out, &threads))
         return NULL;
     PyObject *ret = NULL;
-    if (threads < 1) threads = 1;
-    if (threads > b) threads = (int)(b > 0 ? b : 1);
-    if (threads > 16) threads = 16;
+    threads = ks_clamp_threads(threads, b, 16);
     if (b < 0 || n < 1 || n > INT32_MAX || k < 0 || start < 0 || start >= n) {
         PyErr_SetString(PyExc_ValueError, "fps: bad sizes or start index");
     } else if (pts.len != (Py_ssize_t)(b * 3 * n * sizeof(float)) ||
@@ -198,8 +197,6 @@ static PyObject *fps(PyObject *self, PyObject *args)
             PyErr_NoMemory();
         } else {
             Job jobs[16];
-            pthread_t tid[16];
-            int started[16] = {0};
             for (int t = 0; t < threads; t++) {
                 jobs[t].p = (const float *)pts.buf;
                 jobs[t].n = n;
@@ -211,13 +208,7 @@ static PyObject *fps(PyObject *self, PyObject *args)
                 jobs[t].dist = dist + (size_t)n * t;
             }
             Py_BEGIN_ALLOW_THREADS
-            for (int t = 1; t < threads; t++)
-                started[t] = pthread_create(&tid[t], NULL, run_job, &jobs[t]) == 0;
-            for (int t = 1; t < threads; t++)
-                if (!started[t]) run_job(&jobs[t]);
-            run_job(&jobs[0]);
-            for (int t = 1; t < threads; t++)
-                if (started[t]) pthread_join(tid[t], NULL);
+            ks_run_jobs(run_job, jobs, sizeof(Job), threads, 1);
             Py_END_ALLOW_THREADS
             free(dist);
             Py_INCREF(Py_None);

@@ -23,10 +23,11 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
-#include <pthread.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+
+#include "threads.h"
 
 #define MAX_C 4096
 
@@ -236,24 +237,14 @@ static void *run_job(void *arg)
 static void run_split(Job *base, int64_t align, int threads)
 {
     const int64_t units = base->r / align;
-    if (threads > units) threads = (int)(units > 0 ? units : 1);
-    if (threads > 16) threads = 16;
-    if (threads < 1) threads = 1;
+    threads = ks_clamp_threads(threads, units, 16);
     Job jobs[16];
-    pthread_t tid[16];
-    int started[16] = {0};
     for (int t = 0; t < threads; t++) {
         jobs[t] = *base;
         jobs[t].r0 = units * t / threads * align;
         jobs[t].r1 = units * (t + 1) / threads * align;
     }
-    for (int t = 1; t < threads; t++)
-        started[t] = pthread_create(&tid[t], NULL, run_job, &jobs[t]) == 0;
-    for (int t = 1; t < threads; t++)
-        if (!started[t]) run_job(&jobs[t]);
-    run_job(&jobs[0]);
-    for (int t = 1; t < threads; t++)
-        if (started[t]) pthread_join(tid[t], NULL);
+    ks_run_jobs(run_job, jobs, sizeof(Job), threads, 1);
 }
 
 static int check(int ok, const char *msg)

@@ -1,5 +1,9 @@
-/* Exact k-nearest-neighbour search on a uniform grid, the kernel behind kittishape.ops.knn
- * (built by setup.py; optional: without it the ops use scipy's cKDTree).
+/* kittishape.native._nn: the neighbour kernels (loaded by kittishape.native as nn_kernel; built by
+ * setup.py, optional: without them kittishape.neighbours uses scipy's cKDTree and NumPy). One
+ * file, in sections, because its kernels share code: the grid serves knn and icp, the tree of
+ * boxes nn_sq, chamfer and cloud; near_xy is the last section. Threads: threads.h.
+ *
+ * Exact k-nearest-neighbour search on a uniform grid, the kernel behind kittishape.ops.knn.
  *
  * The tie rule of kittishape.ops.knn, exactly: neighbours are ordered by the key (d2, j) with
  * d2 = ((rx - qx)^2 + (ry - qy)^2) + (rz - qz)^2 in double precision (in that order; built with
@@ -41,10 +45,11 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
-#include <pthread.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+
+#include "threads.h"
 
 #define MAX_DIM 256 /* cells per axis */
 /* tuning (measured on car crops and completions): cell edge sqrt(HF * bbox area / m), and
@@ -584,30 +589,6 @@ static void *run_job(void *arg)
     return NULL;
 }
 
-/* Run fn over jobs[0 .. threads) (each `size` bytes): jobs 1.. on their own threads (inline where
- * a thread cannot start), job 0 on the caller's; returns once all are done. */
-static void run_threads(void *(*fn)(void *), void *jobs, size_t size, int threads)
-{
-    pthread_t tid[64];
-    int started[64] = {0};
-    char *base = (char *)jobs;
-    for (int t = 1; t < threads; t++)
-        started[t] = pthread_create(&tid[t], NULL, fn, base + (size_t)t * size) == 0;
-    for (int t = 1; t < threads; t++)
-        if (!started[t]) fn(base + (size_t)t * size); /* no thread: do its share here */
-    fn(base);
-    for (int t = 1; t < threads; t++)
-        if (started[t]) pthread_join(tid[t], NULL);
-}
-
-/* The fan-outs' thread count: at least 1, at most one per batch item and 64. */
-static int clamp_threads(int threads, Py_ssize_t b)
-{
-    if (threads < 1) threads = 1;
-    if (threads > b) threads = (int)(b > 0 ? b : 1);
-    return threads > 64 ? 64 : threads;
-}
-
 /* An entry point's result once its buffers are filled: None, or MemoryError if a worker could
  * not allocate (called with the GIL held). */
 static PyObject *none_or_nomem(int failed)
@@ -636,7 +617,7 @@ static PyObject *knn(PyObject *self, PyObject *args)
         PyErr_SetString(PyExc_ValueError, "knn: buffer sizes do not match (b, n, 3), (b, m, 3), "
                                           "(b, n, k)");
     } else {
-        threads = clamp_threads(threads, b);
+        threads = ks_clamp_threads(threads, b, KS_MAX_THREADS);
         Job jobs[64];
         int failed = 0;
         Py_BEGIN_ALLOW_THREADS
@@ -653,7 +634,7 @@ static PyObject *knn(PyObject *self, PyObject *args)
             jb->key = (double *)kb.buf;
             jb->failed = 0;
         }
-        run_threads(run_job, jobs, sizeof(Job), threads);
+        ks_run_jobs(run_job, jobs, sizeof(Job), threads, 1);
         for (int t = 0; t < threads; t++) failed |= jobs[t].failed;
         Py_END_ALLOW_THREADS
         ret = none_or_nomem(failed);
@@ -1184,29 +1165,22 @@ static void *half_query(void *arg)
 static int chamfer_run(const double *a, int64_t n, const double *b, int64_t m, int threads,
                        double *out_ab, double *out_ba)
 {
-    Side sa, sb;
-    memset(&sa, 0, sizeof sa);
-    memset(&sb, 0, sizeof sb);
-    sa.p = a;
-    sa.n = n;
-    sb.p = b;
-    sb.n = m;
-    pthread_t tid;
-    int started = threads > 1 && pthread_create(&tid, NULL, side_build, &sb) == 0;
-    side_build(&sa);
-    if (started) pthread_join(tid, NULL);
-    else side_build(&sb);
-    int failed = !sa.built || !sb.built;
+    Side sides[2];
+    memset(sides, 0, sizeof sides);
+    Side *sa = &sides[0], *sb = &sides[1];
+    sa->p = a;
+    sa->n = n;
+    sb->p = b;
+    sb->n = m;
+    ks_run_jobs(side_build, sides, sizeof(Side), 2, threads > 1);
+    int failed = !sa->built || !sb->built;
     if (!failed) {
-        Half ha = {&sa, &sb, out_ab}, hb = {&sb, &sa, out_ba};
-        started = threads > 1 && pthread_create(&tid, NULL, half_query, &hb) == 0;
-        half_query(&ha);
-        if (started) pthread_join(tid, NULL);
-        else half_query(&hb);
-        failed = sa.failed || sb.failed;
+        Half halves[2] = {{sa, sb, out_ab}, {sb, sa, out_ba}};
+        ks_run_jobs(half_query, halves, sizeof(Half), 2, threads > 1);
+        failed = sa->failed || sb->failed;
     }
-    if (sa.built) bvh_free(&sa.t);
-    if (sb.built) bvh_free(&sb.t);
+    if (sa->built) bvh_free(&sa->t);
+    if (sb->built) bvh_free(&sb->t);
     return failed ? -1 : 0;
 }
 
@@ -1678,7 +1652,7 @@ static PyObject *icp(PyObject *self, PyObject *args)
         PyErr_SetString(PyExc_ValueError, "icp: buffer sizes do not match (b, n, 3), (b,), "
                                           "(b, m, 3), (b, 3, 3), (b, 3), (b,)");
     } else {
-        threads = clamp_threads(threads, b);
+        threads = ks_clamp_threads(threads, b, KS_MAX_THREADS);
         IcpJob jobs[64];
         int failed = 0;
         Py_BEGIN_ALLOW_THREADS
@@ -1695,7 +1669,7 @@ static PyObject *icp(PyObject *self, PyObject *args)
             jb->c1 = b * (t + 1) / threads;
             jb->failed = 0;
         }
-        run_threads(run_icp, jobs, sizeof(IcpJob), threads);
+        ks_run_jobs(run_icp, jobs, sizeof(IcpJob), threads, 1);
         for (int t = 0; t < threads; t++) failed |= jobs[t].failed;
         Py_END_ALLOW_THREADS
         ret = none_or_nomem(failed);

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from kittishape.neighbours.search import knn_np
-from kittishape.ops.knn import _check_clouds, _knn_dense, _np64, _use_tree, _workers
+from kittishape.ops.knn import as_float64, check_clouds, knn_dense, tree_workers, use_tree
 
 
 def ball_query(centres: torch.Tensor, points: torch.Tensor, radius: float, k: int
@@ -30,22 +30,22 @@ def ball_query(centres: torch.Tensor, points: torch.Tensor, radius: float, k: in
     Raises:
         ValueError: shapes that do not fit, k < 1, radius ≤ 0.
     """
-    _check_clouds("ball_query", centres, points, k)
+    check_clouds("ball_query", centres, points, k)
     if not radius > 0:
         raise ValueError(f"ball_query: radius must be > 0, got {radius!r}")
-    if not _use_tree(centres, points):
+    if not use_tree(centres, points):
         return _ball_dense(centres, points, radius, k)
     # on the host (C kernel or cKDTree): small torch ops go through the intra-op pool, which
     # stalls on a busy machine
-    idx, _ = knn_np(_np64(centres), _np64(points), k, bound=radius, ball=True,
-                    workers=_workers())
+    idx, _ = knn_np(as_float64(centres), as_float64(points), k, bound=radius, ball=True,
+                    workers=tree_workers())
     return torch.from_numpy(idx)
 
 
 def _ball_dense(centres: torch.Tensor, points: torch.Tensor, radius: float, k: int
                 ) -> torch.Tensor:
     kf = min(k, points.shape[1])
-    idx, key = _knn_dense(centres, points, kf)
+    idx, key = knn_dense(centres, points, kf)
     idx = torch.where(key > radius * radius, idx[..., :1], idx)
     if kf < k:
         idx = torch.cat([idx, idx[..., :1].expand(-1, -1, k - kf)], dim=-1)
@@ -55,7 +55,7 @@ def _ball_dense(centres: torch.Tensor, points: torch.Tensor, radius: float, k: i
 def ball_query_naive(centres: torch.Tensor, points: torch.Tensor, radius: float, k: int
                      ) -> torch.Tensor:
     """Dense reference of :func:`ball_query` (B·M·N float64 keys); tests only."""
-    _check_clouds("ball_query_naive", centres, points, k)
+    check_clouds("ball_query_naive", centres, points, k)
     return _ball_dense(centres, points, radius, k)
 
 

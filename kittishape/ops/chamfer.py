@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from kittishape.neighbours.search import chamfer_np
-from kittishape.ops.knn import _check_clouds, _gathered_sq_dist, _knn, nn_sq_dist_naive
+from kittishape.ops.knn import check_clouds, gathered_sq_dist, knn_exact, nn_sq_dist_naive
 
 __all__ = ["chamfer_distance", "chamfer_distance_naive", "chamfer_np"]
 
@@ -31,8 +31,8 @@ def chamfer_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         ValueError: shapes that do not fit or an empty cloud.
     """
     a, b, unbatched = _batched("chamfer_distance", a, b)
-    d_ab = _gathered_sq_dist(a, b, _knn(a, b, 1)[..., 0]).mean(dim=1)
-    d_ba = _gathered_sq_dist(b, a, _knn(b, a, 1)[..., 0]).mean(dim=1)
+    d_ab = gathered_sq_dist(a, b, knn_exact(a, b, 1)[..., 0]).mean(dim=1)
+    d_ba = gathered_sq_dist(b, a, knn_exact(b, a, 1)[..., 0]).mean(dim=1)
     out = d_ab + d_ba.to(d_ab.dtype)
     return out[0] if unbatched else out
 
@@ -52,5 +52,5 @@ def _batched(op: str, a: torch.Tensor, b: torch.Tensor
     unbatched = isinstance(a, torch.Tensor) and a.dim() == 2
     if unbatched:
         a, b = a[None], b[None]
-    _check_clouds(op, a, b)
+    check_clouds(op, a, b)
     return a, b, unbatched

@@ -21,7 +21,7 @@ inputs repeat points) are exact ties, so the copy with the smaller index comes f
   first copy, so lifted clouds cause no redos.
 - CPU without the kernel, tiny batches (``B · N · M ≤ 2¹³``, e.g. one 64-point cloud, where
   building trees costs more than a dense pass; measured, see docs/design.md) and every other
-  device (CUDA: no tree there): the dense reference ``_knn_dense``.
+  device (CUDA: no tree there): the dense reference ``knn_dense``.
 """
 
 from __future__ import annotations
@@ -30,12 +30,13 @@ import numpy as np
 import torch
 
 from kittishape.neighbours import search as nn_np
-from kittishape.neighbours.search import _CHUNK, _keys_np, _knn_tree, knn_np  # noqa: F401 (re-exported)
+from kittishape.neighbours.search import knn_np
+from kittishape.neighbours.tree import CHUNK
 
 _DENSE_MAX = 1 << 13  # B · N · M up to which the dense pass beats the trees on the CPU
 
 
-def _check_clouds(op: str, query: torch.Tensor, ref: torch.Tensor, k: int | None = None) -> None:
+def check_clouds(op: str, query: torch.Tensor, ref: torch.Tensor, k: int | None = None) -> None:
     """Raise ``ValueError`` unless query (B, N, 3) and ref (B, M, 3) fit, with N, M ≥ 1 and
     k ≥ 1 (k ≤ M is up to each op)."""
     for name, t in (("query", query), ("ref", ref)):
@@ -63,7 +64,7 @@ def _sq_dists_exact(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     sum in x, y, z order) is the tie rule's, which the tree path reproduces in NumPy.
     """
     a, b = a.detach().double(), b.detach().double()
-    rows = max(1, _CHUNK // max(1, a.shape[0] * b.shape[1] * 3))
+    rows = max(1, CHUNK // max(1, a.shape[0] * b.shape[1] * 3))
     out = []
     for i in range(0, a.shape[1], rows):
         d = b[:, None] - a[:, i:i + rows, None]
@@ -71,7 +72,7 @@ def _sq_dists_exact(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.cat(out, dim=1)
 
 
-def _knn_dense(query: torch.Tensor, ref: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+def knn_dense(query: torch.Tensor, ref: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Reference: (B, N, k) indices and (B, N, k) float64 keys by the tie rule, k ≤ M, on the
     tensors' device. A stable sort of the keys keeps equal keys in index order."""
     key = _sq_dists_exact(query, ref)
@@ -84,26 +85,27 @@ def _knn_dense(query: torch.Tensor, ref: torch.Tensor, k: int) -> tuple[torch.Te
     return idx, key.gather(-1, idx)
 
 
-def _workers() -> int:
+def tree_workers() -> int:
     """Threads of the host search (the kernel's, or cKDTree's ``workers``): the torch thread
     count, so one setting bounds both."""
     return max(1, torch.get_num_threads())
 
 
-def _use_tree(query: torch.Tensor, ref: torch.Tensor) -> bool:
+def use_tree(query: torch.Tensor, ref: torch.Tensor) -> bool:
     """Whether the search runs on the host (C kernel or cKDTree) rather than densely."""
     b, n, _ = query.shape
     return query.device.type == "cpu" and (nn_np._NATIVE or b * n * ref.shape[1] > _DENSE_MAX)
 
 
-def _knn(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
+def knn_exact(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
     """(B, N, k) int64 indices by the tie rule, k ≤ M, on the query's device; no gradient."""
-    if not _use_tree(query, ref):
-        return _knn_dense(query, ref, k)[0]
-    return torch.from_numpy(knn_np(_np64(query), _np64(ref), k, workers=_workers())[0])
+    if not use_tree(query, ref):
+        return knn_dense(query, ref, k)[0]
+    idx, _ = knn_np(as_float64(query), as_float64(ref), k, workers=tree_workers())
+    return torch.from_numpy(idx)
 
 
-def _np64(t: torch.Tensor) -> np.ndarray:
+def as_float64(t: torch.Tensor) -> np.ndarray:
     """A CPU tensor as a float64 array, converted by NumPy: a torch cast would run on the intra-op
     thread pool, whose barrier stalls for milliseconds on a busy machine."""
     t = t.detach()
@@ -129,13 +131,13 @@ def nn_sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         (B, N), in ``a``'s dtype (float32 for half inputs), squared input units.
 
     Raises:
-        ValueError: on shapes that do not fit (see ``_check_clouds``).
+        ValueError: on shapes that do not fit (see ``check_clouds``).
     """
-    _check_clouds("nn_sq_dist", a, b)
-    return _gathered_sq_dist(a, b, _knn(a, b, 1)[..., 0])
+    check_clouds("nn_sq_dist", a, b)
+    return gathered_sq_dist(a, b, knn_exact(a, b, 1)[..., 0])
 
 
-def _gathered_sq_dist(a: torch.Tensor, b: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+def gathered_sq_dist(a: torch.Tensor, b: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """a (B, N, 3), b (B, M, 3), idx (B, N) → |a − b[idx]|² (B, N), differentiable.
 
     Few, whole-tensor ops (each small torch op may wait on the intra-op pool)."""
@@ -162,22 +164,22 @@ def knn_indices(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
     Raises:
         ValueError: shapes that do not fit, k < 1 or k > M.
     """
-    _check_clouds("knn_indices", query, ref, k)
+    check_clouds("knn_indices", query, ref, k)
     if k > ref.shape[1]:
         raise ValueError(f"knn_indices: k = {k} > {ref.shape[1]} reference points")
-    return _knn(query, ref, k)
+    return knn_exact(query, ref, k)
 
 
 def knn_indices_naive(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
     """Dense reference of :func:`knn_indices` (B·N·M float64 keys, stable sort); tests only."""
-    _check_clouds("knn_indices_naive", query, ref, k)
-    return _knn_dense(query, ref, k)[0]
+    check_clouds("knn_indices_naive", query, ref, k)
+    return knn_dense(query, ref, k)[0]
 
 
 def nn_sq_dist_naive(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Dense reference of :func:`nn_sq_dist`: (B, N, M) distances by differences in ``a``'s
     dtype, min over M (the gradient goes to the first minimum); tests only."""
-    _check_clouds("nn_sq_dist_naive", a, b)
+    check_clouds("nn_sq_dist_naive", a, b)
     dt = torch.promote_types(a.dtype, torch.float32)
     d = b.to(dt)[:, None] - a.to(dt)[:, :, None]
     return (d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]).min(-1).values

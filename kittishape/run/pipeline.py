@@ -19,10 +19,9 @@ from __future__ import annotations
 import time
 import zlib
 from collections import defaultdict, deque
-from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import nullcontext
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,9 +31,10 @@ from kittishape.datasets.kitti_tracking import KittiTrackingSequence
 from kittishape.errors import BadScanError, NoTracksError, UserError
 from kittishape.formats.kitti import TrackRow
 from kittishape.methods import Completion, CompletionMethod
+from kittishape.progress import Say, print_message
 from kittishape.run.config import PipelineConfig, load_method, resolve_weights, resolved
 from kittishape.run.records import record, write_output
-from kittishape.run.results import ResultsFolder
+from kittishape.run.results import ResultsFolder, RunSummary
 from kittishape.run.scoring import TrackletScores
 from kittishape.run.tables import write_tables
 from kittishape.tracking.frames import NormalisedFrame, crop_boxes, normalise_crop
@@ -63,30 +63,8 @@ class StreamStats:
                            self.bad_scans + other.bad_scans, self.scans_read + other.scans_read, t)
 
 
-@dataclass
-class RunSummary:
-    out_dir: Path
-    tracklets: int
-    skipped_done: int
-    frames_completed: int
-    frames_recorded: int
-    timings: dict[str, float]
-    bad_scans: int = 0
-    complete: bool = True
-
-
 def _seed_of(*parts: object) -> int:
     return zlib.crc32("/".join(str(p) for p in parts).encode())
-
-
-def print_message(kind: str, msg: str) -> None:
-    """Default message sink, on stderr and bar-aware: notes as they are, warnings and errors
-    (a failed sequence) prefixed."""
-    prefix = {"warning": "kittishape: warning: ", "error": "kittishape: "}.get(kind, "")
-    progress.note(prefix + msg)
-
-
-Say = Callable[[str, str], None]
 
 
 class CompletionPipeline:
@@ -427,6 +405,22 @@ class CompletionPipeline:
         t = time.perf_counter()
         scores.add(rec, points, observed, output, scale, tl.track_id, tl.key)
         self.timings["figures_s"] += time.perf_counter() - t
+
+
+def run_sequence(cfg: PipelineConfig, points: int | None = None, quiet: bool = True,
+                 overwrite: bool = False, strict: bool = False) -> RunSummary:
+    """Complete one sequence into ``cfg.out / SSSS`` (the whole job: the folder's lock, the
+    stream, the tables); a rerun resumes. The library's ``kittishape complete --seq S``.
+
+    Args:
+        points: input points per frame [default: the method's input size (the network's),
+            else ``cfg.crop.n_points``], as ``complete --points``.
+    """
+    method = load_method(cfg)
+    n = points or method.input_points or cfg.crop.n_points
+    cfg = replace(cfg, crop=replace(cfg.crop, n_points=n))
+    return CompletionPipeline(cfg, quiet=quiet, overwrite=overwrite, strict=strict,
+                              method=method).run()
 
 
 # ------------------------------------------------------------------ the units of a batch run

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,20 @@ from kittishape.errors import UserError
 from kittishape.formats.atomic import atomic_write_text, remove_stale_temps
 from kittishape.formats.kitti import read_text
 from kittishape.tracking.tracklets import Tracklet
+
+
+@dataclass
+class RunSummary:
+    """What one sequence's run left in its folder: counts, timings, whether it completed."""
+
+    out_dir: Path
+    tracklets: int
+    skipped_done: int
+    frames_completed: int
+    frames_recorded: int
+    timings: dict[str, float]
+    bad_scans: int = 0
+    complete: bool = True
 
 
 class ResultsFolder:

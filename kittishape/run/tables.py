@@ -139,6 +139,46 @@ def scores_text(scores: Scores) -> str:
     return "\n".join(parts)
 
 
+@dataclass
+class RunResults:
+    """A finished run of one sequence, as tables (pandas): what :func:`read_results` gives.
+
+    Attributes:
+        seq_dir: the sequence's results folder (``OUT/SSSS``).
+        frames: ``frames.csv``, one row per track and frame (status, boxes, alignment, CD to
+            the true shape on simulated data, files).
+        consistency: ``consistency.csv``, CD ×10⁴ between consecutive outputs.
+        fidelity: ``fidelity.csv``, fidelity and future fidelity ×10⁴ per completed frame.
+        method: the run's method (from ``config.json``).
+    """
+
+    seq_dir: Path
+    frames: pd.DataFrame
+    consistency: pd.DataFrame
+    fidelity: pd.DataFrame
+    method: str
+
+    def summary(self) -> str:
+        """The consistency and fidelity summaries, as ``kittishape consistency`` prints
+        them."""
+        return Scores({self.method: self.consistency}, {self.method: self.fidelity}).text()
+
+
+def read_results(path: Path, seq: int | None = None) -> RunResults:
+    """The tables of a finished run: ``path`` is a sequence's results folder
+    (``results/temporal/0017``) or a results folder holding one sequence (or ``seq``)."""
+    import pandas as pd
+
+    dirs = sequence_dirs(Path(path), seq)
+    if len(dirs) > 1:
+        from kittishape.errors import UserError
+
+        raise UserError(f"{path} holds sequences {', '.join(d.name for d in dirs)}: pass seq")
+    d = dirs[0]
+    return RunResults(d, consistency.read_frames(d), pd.read_csv(d / "consistency.csv"),
+                      pd.read_csv(d / "fidelity.csv"), run_name(d.parent, dirs, {}))
+
+
 # ------------------------------------------------------------------------ the batch summary
 def sequence_row(outcome: SeqOutcome, out: Path) -> dict:
     """One summary row, from the sequence's files (so a resumed run writes the same row)."""

@@ -15,7 +15,7 @@ import numpy as np
 
 from kittishape.formats.kitti import Calib, TrackRow
 from kittishape.geometry.boxes import box_diagonal, object_to_velo, points_in_box, transform
-from kittishape.neighbours.search import native_within_xy, within_xy
+from kittishape.neighbours.xy import native_within_xy, within_xy
 
 
 @dataclass(frozen=True)
