@@ -4,7 +4,9 @@ Each track keeps a state (the network's `TrackState`: GRU memory + window); each
 crops of all live tracks go through the network in one batch and every track gets its completed
 shape and a refined pose.
 
-    python examples/online_tracking.py [--frames N]
+    python examples/online_tracking.py [KITTI_ROOT SEQ TRACKS] [--frames N]
+
+Without a KITTI root it uses the embedded simulated sequence 0017 (generated on first use).
 """
 
 from __future__ import annotations
@@ -18,10 +20,17 @@ import kittishape as ks
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("data", nargs="*", help="KITTI_ROOT SEQ TRACKS (TRACKS: a file, or gt)")
     ap.add_argument("--frames", type=int, default=None, help="only the first N frames")
     args = ap.parse_args(argv)
-    seq = ks.KittiTrackingSequence(ks.embedded_root(17), "training", 17)
-    tracklets = ks.build_tracklets(seq.tracks(None), min_score=ks.AB3DMOT_CAR_THRESHOLD)
+    if len(args.data) == 3:
+        root, number, tracks = args.data[0], int(args.data[1]), args.data[2]
+    else:
+        root, number, tracks = ks.embedded_root(17), 17, None
+    seq = ks.KittiTrackingSequence(root, "training", number)
+    # tracker output is filtered by AB3DMOT's score threshold; ground truth has no scores
+    min_score = None if tracks == "gt" else ks.AB3DMOT_CAR_THRESHOLD
+    tracklets = ks.build_tracklets(seq.tracks(tracks), min_score=min_score)
     method = ks.TemporalMethod.from_weights()  # the shipped weights
     states = {t.key: method.new_state(0) for t in tracklets}
     rows = {(t.key, r.frame): r for t in tracklets for r in t.rows}

@@ -31,7 +31,7 @@ _API = {
     "normalise_frame": "kittishape.tracking.frames",
     "build_tracklets": "kittishape.tracking.tracklets",
     "KittiTrackingSequence": "kittishape.datasets.kitti_tracking",
-    "run_sequence": "kittishape.run.pipeline",
+    "run_sequence": "kittishape.run.sequence",
     "RunSummary": "kittishape.run.results",
     "read_results": "kittishape.run.tables",
     "RunResults": "kittishape.run.tables",
@@ -67,8 +67,8 @@ if TYPE_CHECKING:
     from kittishape.methods.temporal import TemporalMethod
     from kittishape.model.network import TrackState
     from kittishape.run.config import AB3DMOT_CAR_THRESHOLD, PipelineConfig
-    from kittishape.run.pipeline import run_sequence
     from kittishape.run.results import RunSummary
+    from kittishape.run.sequence import run_sequence
     from kittishape.run.tables import RunResults, read_results
     from kittishape.sim.embedded import embedded_root
     from kittishape.tracking.frames import CropConfig, NormalisedFrame, normalise_frame

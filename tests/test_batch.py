@@ -21,7 +21,7 @@ from kittishape.errors import UserError
 from kittishape.run.batch import BatchOptions, parse_seqs, run_batch
 from kittishape.run.config import PipelineConfig
 from kittishape.tracking.frames import CropConfig
-from tests.conftest import make_sequence
+from tests.helpers import make_sequence
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -27,16 +27,15 @@ def test_flops_scale_with_the_batch():
 
 
 def test_model_rows_are_consistent():
-    rows = bench_model(_tiny(), batches=(1, 2), reps=1, bf16=False)
+    """One row per batch size (fp32 only where bf16 is not asked for), each with the network's
+    own FLOPs and measured, finite timings."""
+    net = _tiny()
+    rows = bench_model(net, batches=(1, 2), reps=1, bf16=False)
     assert [(r["precision"], r["batch"]) for r in rows] == [("fp32", 1), ("fp32", 2)]
     for r in rows:
-        for k in ("ms_per_object", "side_by_side_ms", "flop_floor_ms"):
+        assert r["gflop_per_object"] * 1e9 == model_flops(net, 1)
+        for k in ("ms_per_object", "side_by_side_ms", "flop_floor_ms", "matmul_peak_gflops"):
             assert math.isfinite(r[k]) and r[k] > 0, k
-        assert math.isclose(r["x_floor"], r["ms_per_object"] / r["flop_floor_ms"])
-        assert math.isclose(r["x_floor_side"], r["side_by_side_ms"] / r["flop_floor_ms"])
-        assert math.isclose(r["flop_floor_ms"],
-                            r["gflop_per_object"] / r["matmul_peak_gflops"] * 1e3)
-        assert r["max_diff_vs_fp32"] == 0.0
 
 
 def test_side_by_side_leaves_the_callers_thread_count():

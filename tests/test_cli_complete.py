@@ -14,7 +14,7 @@ from kittishape.cli.main import cli
 from kittishape.formats.kitti import read_calib, read_tracks
 from kittishape.formats.ply import read_ply
 from kittishape.geometry.boxes import object_to_velo
-from tests.conftest import AB3DMOT, TRACKING, car_label, need
+from tests.helpers import AB3DMOT, TRACKING, car_label, need
 
 
 def run(*args: str):

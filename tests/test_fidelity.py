@@ -17,7 +17,7 @@ from kittishape.metrics.fidelity import FUTURE, fidelity, fidelity_table
 from kittishape.run.config import PipelineConfig
 from kittishape.run.pipeline import CompletionPipeline
 from kittishape.tracking.frames import NormalisedFrame
-from tests.conftest import car_label
+from tests.helpers import car_label
 
 
 def _grid(spacing: float = 0.1) -> np.ndarray:

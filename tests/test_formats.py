@@ -18,7 +18,7 @@ from kittishape.formats.kitti import (
     read_velodyne,
 )
 from kittishape.formats.table import read_rows, to_csv
-from tests.conftest import AB3DMOT, TRACKING, need
+from tests.helpers import AB3DMOT, TRACKING, need
 
 
 def test_both_calib_styles_give_the_same_transform():

@@ -8,6 +8,7 @@ every time; ``HYPOTHESIS_PROFILE=fuzz`` runs many more.
 
 from __future__ import annotations
 
+import math
 import tempfile
 from pathlib import Path
 
@@ -26,7 +27,7 @@ from kittishape.formats.kitti import (
     read_velodyne,
 )
 from kittishape.formats.ply import read_pcd, read_ply, write_pcd, write_ply
-from tests.conftest import AB3DMOT, SHARED, TRACKING
+from tests.helpers import AB3DMOT, SHARED, TRACKING
 
 WORK = Path(tempfile.mkdtemp(prefix="kittishape-fuzz-"))  # one folder for every example
 
@@ -280,16 +281,25 @@ def test_fuzz_samples_are_valid():
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_bytes(blob)
         assert len(reader(p)) > 0
-    for reader, lines in ((read_calib, CALIB_DEVKIT), (read_calib, CALIB_OBJECT),
-                          (read_label_02, LABEL), (lambda p: read_tracks(p, 12), DATA0),
-                          (read_oxts_poses, OXTS)):
-        p = WORK / "valid" / "0012.txt"
+    p = WORK / "valid" / "0012.txt"
+    calibs = []
+    for lines in (CALIB_DEVKIT, CALIB_OBJECT):  # both key styles: the same calib
         p.write_text("\n".join(lines) + "\n")
-        assert reader(p) is not None
+        calibs.append(read_calib(p))
+    assert np.array_equal(calibs[0].velo_to_rect, calibs[1].velo_to_rect)
+    assert calibs[0].P2.shape == (3, 4) and np.isfinite(calibs[0].velo_to_rect).all()
+    for reader, lines in ((read_label_02, LABEL), (lambda p: read_tracks(p, 12), DATA0)):
+        p.write_text("\n".join(lines) + "\n")
+        rows = reader(p)  # one row per line, its type and frame as written
+        assert [(r.frame, r.type) for r in rows] == [(int(ln.split()[0]), ln.split()[2])
+                                                     for ln in lines]
+        assert all(math.isfinite(r.l) for r in rows)
+    p.write_text("\n".join(OXTS) + "\n")
+    assert read_oxts_poses(p).shape == (len(OXTS), 4, 4)
     d = WORK / "valid" / "trk"
     d.mkdir(exist_ok=True)
     (d / "000000.txt").write_text("\n".join(TRK) + "\n")
-    assert read_ab3dmot(d)
+    assert [r.track_id for r in read_ab3dmot(d)] == [int(ln.split()[-1]) for ln in TRK]
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -19,8 +19,8 @@ from kittishape.datasets.meshes import (
 from kittishape.errors import UserError
 from kittishape.sim.lidar import LidarModel
 from kittishape.sim.partials import lidar_views
-from kittishape.sim.shapes import CarMesh, _box
-from tests.conftest import SHARED, need
+from kittishape.sim.shapes import CarMesh, box_mesh
+from tests.helpers import SHARED, need
 
 MESHES = SHARED / "meshes"
 
@@ -52,7 +52,7 @@ def test_read_obj_polygons_and_references(tmp_path: Path):
 
 
 def test_mesh_is_scaled_per_axis_to_given_dimensions(tmp_path: Path):
-    v, t = _box((-3.0, -1.0, 0.0), (5.0, 2.0, 0.5))  # other units, off centre
+    v, t = box_mesh((-3.0, -1.0, 0.0), (5.0, 2.0, 0.5))  # other units, off centre
     car = load_mesh_car(_write_obj(tmp_path / "b.obj", v, t), (4.1, 1.7, 1.45))
     np.testing.assert_allclose(car.vertices.max(0) - car.vertices.min(0), (4.1, 1.7, 1.45))
     np.testing.assert_allclose((car.vertices.max(0) + car.vertices.min(0)) / 2, 0.0, atol=1e-12)
@@ -78,8 +78,8 @@ def test_real_mesh_scaled_and_scanned_points_lie_on_its_surface():
 
 
 def test_outer_surface_leaves_out_what_cannot_be_seen(tmp_path: Path):
-    shell_v, shell_t = _box((-2.0, -0.8, -0.7), (2.0, 0.8, 0.7))
-    inner_v, inner_t = _box((-0.3, -0.3, -0.3), (0.3, 0.3, 0.3))
+    shell_v, shell_t = box_mesh((-2.0, -0.8, -0.7), (2.0, 0.8, 0.7))
+    inner_v, inner_t = box_mesh((-0.3, -0.3, -0.3), (0.3, 0.3, 0.3))
     v = np.concatenate([shell_v, inner_v])
     t = np.concatenate([shell_t, inner_t + len(shell_v)])
     closed = CarMesh(v, t.astype(np.int32), np.zeros(len(t), np.int8), (4.0, 1.6, 1.4), "c", 0)

@@ -26,21 +26,11 @@ from kittishape.ops.ball_query import ball_query_naive
 from kittishape.ops.chamfer import chamfer_distance_naive, chamfer_np
 from kittishape.ops.fps import _fps_c, _fps_numpy, _fps_torch
 from kittishape.ops.knn import knn_indices_naive, nn_sq_dist_naive
+from tests.helpers import car
 
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 # the kernel-vs-reference checks; a build without the kernel fails test_fps_kernel_is_built only
 FPS_KERNEL = pytest.mark.skipif(fps_kernel is None, reason="the FPS kernel is not built")
-
-
-def car(b: int, n: int, seed: int, dtype=torch.float32) -> torch.Tensor:
-    """(b, n, 3) noisy points on three faces of a car-sized box (diagonal 1)."""
-    rng = np.random.default_rng(seed)
-    half = np.array([0.438, 0.175, 0.164])
-    p = rng.uniform(-1, 1, (b, n, 3)) * half
-    face = rng.integers(0, 3, (b, n))
-    for f, sign in ((0, 1), (1, -1), (2, 1)):
-        p[..., f][face == f] = sign * half[f]
-    return torch.as_tensor(p + 0.003 * rng.standard_normal(p.shape), dtype=dtype)
 
 
 def lifted(x: torch.Tensor, distinct: int, seed: int) -> torch.Tensor:

@@ -8,7 +8,7 @@ import pytest
 from kittishape.datasets.pcn import CAR_SYNSET, PCN_TO_OBJECT, PCNCars
 from kittishape.errors import UserError
 from kittishape.formats.ply import read_pcd, write_pcd
-from tests.conftest import SHARED, need
+from tests.helpers import SHARED, need
 
 
 def _make_tree(root, split="train"):

@@ -9,7 +9,7 @@ from click.testing import CliRunner
 from kittishape.cli.main import cli
 
 from kittishape import progress
-from tests.conftest import make_sequence
+from tests.helpers import make_sequence
 
 
 @pytest.fixture
@@ -28,10 +28,10 @@ def invoke(*args):
 
 
 def test_no_terminal_no_bar(tiny_root, tmp_path):
-    assert not progress.visible(quiet=True)
     res = invoke("complete", "--seq", 3, "--root", tiny_root, "--tracks", "gt", "--method", "raw",
                  "--out", tmp_path / "o")
-    assert "0003 raw" not in res.stderr and "\r" not in res.output  # not even the label
+    assert "8 frame(s) of 2 tracklet(s) completed" in res.stdout  # the run did its work
+    assert "0003 raw" not in res.stderr and "\r" not in res.output  # and not even the label
 
 
 def test_complete_bars_frames_per_sequence(tiny_calib, tmp_path, terminal):

@@ -123,7 +123,7 @@ def test_evaluation_plot(tmp_path: Path):
 
 
 def test_real_0012_fidelity_and_scene(tmp_path: Path):
-    from tests.conftest import AB3DMOT, TRACKING, need
+    from tests.helpers import AB3DMOT, TRACKING, need
 
     need(TRACKING / "training" / "velodyne" / "0012")
     out = tmp_path / "raw"

@@ -16,7 +16,7 @@ from kittishape.sim.shapes import (
     ground_truth_points,
     sample_dims,
 )
-from tests.conftest import TRACKING, need
+from tests.helpers import TRACKING, need
 
 
 @pytest.mark.parametrize("style", STYLE_NAMES)

@@ -1,6 +1,6 @@
-"""The streaming pipeline (issue 7 B): reading, cropping and writing on helper threads give the
-serial run's outputs byte for byte; the tables from the figures kept on the records equal the
-ones recomputed from the PLYs; the per-scan crop index finds the same points."""
+"""The stream (kittishape.run.pipeline): reading, cropping and writing on helper threads give
+the serial run's outputs byte for byte; the tables from the figures kept on the records equal
+the ones recomputed from the PLYs."""
 
 from __future__ import annotations
 
@@ -14,13 +14,10 @@ import pytest
 from click.testing import CliRunner
 from kittishape.cli.main import cli
 
-import kittishape.neighbours.xy as xy_mod
-from kittishape.formats.kitti import TrackRow
 from kittishape.metrics.consistency import consistency_table
 from kittishape.metrics.fidelity import fidelity_table
 from kittishape.run.pipeline import CompletionPipeline
-from kittishape.tracking.frames import CropConfig, ScanIndex, crop_box, crop_boxes, normalise_frame
-from tests.conftest import make_sequence
+from tests.helpers import make_sequence
 
 
 @pytest.fixture(scope="module")
@@ -116,59 +113,5 @@ def test_tables_from_the_records_equal_the_ones_from_the_plys(stream_root, weigh
     assert {n: (seq / n).read_bytes() for n in before} == before
 
 
-def test_scan_index_crops_the_same_points():
-    """The crop through the per-scan grid takes the same points, in the same order, as the crop
-    over the whole scan: boxes inside, at the edge and outside the scan, far outliers, a box
-    straddling cell borders."""
-    from kittishape.formats.kitti import Calib
-
-    rng = np.random.default_rng(0)
-    scan = np.concatenate([rng.uniform(-40, 40, (20000, 3)), rng.normal(0, 3, (5000, 3)),
-                           [[9000, -9000, 1], [-9999, 5, 0], [4.0, 4.0, 0.5], [8.0, 0, 0]]]
-                          ).astype(np.float32)
-    calib = Calib(P2=np.eye(4)[:3], R_rect=np.eye(4), Tr_velo_cam=np.eye(4),
-                  Tr_imu_velo=np.eye(4))
-    index = ScanIndex(scan)
-    cfg = CropConfig(ground=0.0)
-    # camera = velodyne here: x, y (down), z; boxes by their bottom centre
-    spots = [(0, 0), (4.0, 4.0), (39.5, -39.5), (60, 0), (8.0, 0.0), (-12, 7.9), (9000, -9000),
-             *rng.uniform(-45, 45, (40, 2))]
-    for i, (x, z) in enumerate(spots):
-        row = TrackRow(0, i, "Car", 3.0, 3.2, 4.5, float(x), 1.0, float(z),
-                       float(rng.uniform(-3, 3)))
-        want = crop_box(scan, row, calib, cfg)
-        got = crop_box(scan, row, calib, cfg, index)
-        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
-        a = normalise_frame(scan, row, calib, cfg, "t", np.random.default_rng(i))
-        b = normalise_frame(scan, row, calib, cfg, "t", np.random.default_rng(i), index)
-        assert np.array_equal(a.points, b.points) and np.array_equal(a.observed, b.observed)
-    assert sum(len(crop_box(scan, TrackRow(0, 0, "Car", 3.0, 3.2, 4.5, float(x), 1.0, float(z),
-                                           0.0), calib, cfg, index)[0]) > 0
-               for x, z in spots) > 10
 
 
-@pytest.mark.parametrize("native", [True, False])
-def test_crop_boxes_equal_crop_box(native, monkeypatch):
-    """A frame's boxes cropped together (the one-pass pre-filter, or its fallback) give each
-    box's crop_box, bit for bit: a (N, 4) scan, overlapping boxes, boxes off the scan, one box."""
-    from kittishape.formats.kitti import Calib
-
-    if native and not xy_mod.native_within_xy():
-        pytest.skip("the neighbour kernel is not built")
-    monkeypatch.setattr(xy_mod, "_NATIVE", native)
-    rng = np.random.default_rng(1)
-    scan = np.concatenate([rng.uniform(-30, 30, (30000, 4)), rng.normal(0, 4, (6000, 4))]
-                          ).astype(np.float32)
-    calib = Calib(P2=np.eye(4)[:3], R_rect=np.eye(4), Tr_velo_cam=np.eye(4),
-                  Tr_imu_velo=np.eye(4))
-    cfg = CropConfig()
-    rows = [TrackRow(0, i, "Car", 1.6, 1.8, 4.2, float(x), float(rng.uniform(0.5, 1.5)),
-                     float(z), float(rng.uniform(-3, 3)))
-            for i, (x, z) in enumerate([(0, 0), (1.0, 0.5), (50, 50), *rng.normal(0, 6, (20, 2))])]
-    for some in (rows, rows[:1], []):
-        got = crop_boxes(scan, some, calib, cfg)
-        want = [crop_box(scan[:, :3], r, calib, cfg) for r in some]
-        assert len(got) == len(want)
-        for (g, go, gd), (w, wo, wd) in zip(got, want):
-            assert np.array_equal(g, w) and np.array_equal(go, wo) and gd == wd
-    assert sum(len(c[0]) > 20 for c in crop_boxes(scan, rows, calib, cfg)) > 10

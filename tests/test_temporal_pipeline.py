@@ -15,15 +15,10 @@ from kittishape.cli.main import cli
 from kittishape.formats.kitti import read_calib
 from kittishape.formats.ply import read_ply
 from kittishape.geometry.boxes import box_to_rect_pose, matrix_to_rotvec, rotvec_to_matrix
-from kittishape.model.config import ModelConfig
 from kittishape.model.io import save_weights
 from kittishape.model.network import TemporalCompletionNet
 from kittishape.sim.embedded import EMBEDDED_VERSION
-
-# a small net with the default 2048-point input and output, so it plugs into the pipeline as is
-SMALL = ModelConfig(tnet_widths=(8, 16), tnet_fc=(16,), enc_widths1=(8, 16), ftnet_widths=(8, 16),
-                    enc_widths2=(16, 32), code_dim=32, dec_widths=(32,), n_fe=128, ball_k=4,
-                    fe_widths=(8,), refine_widths=(16,), graph_k=4, gcn_widths=(16,))
+from tests.helpers import SMALL
 
 
 @pytest.fixture(scope="module")

@@ -34,7 +34,7 @@ SHARD = 64
 SPLIT_BASE = {"train": 1_000_000, "val": 2_000_000, "test": 3_000_000}
 
 
-def _training_lidar():
+def training_lidar():
     from kittishape.sim.lidar import LidarModel
 
     # the settings the shipped weights were trained with (more dropout than the sequence
@@ -66,7 +66,7 @@ def make_shard(split: str, shard: int, n_shapes: int, seed: int = 0, dense: bool
             out["gt16k"].append(ground_truth_points(car, 16384, seed=s + 1) / diag)
         out["dims"].append(car.dims)
         out["seeds"].append(s)
-        lidar = lidar_views(car, rng, lidar=_training_lidar())
+        lidar = lidar_views(car, rng, lidar=training_lidar())
         for kind, views in (("lidar", lidar), ("depth", depth_views(car, rng))):
             out[f"{kind}_pts"].extend(views)
             out[f"{kind}_n"].append([len(v) for v in views])

@@ -115,17 +115,17 @@ def mesh_cars(folder: Path, draw: int, n_frames: int, seed: int = 0) -> list[Eva
     """Every mesh of a folder, scaled to dims drawn for ``draw`` and scanned along a trajectory.
 
     The scan uses the lidar settings of the training / test data
-    (:func:`kittishape.datasets.simcars._training_lidar`), so meshes and procedural cars are
+    (:func:`kittishape.datasets.simcars.training_lidar`), so meshes and procedural cars are
     seen by the same sensor.
     """
     from kittishape.datasets.meshes import mesh_draw, mesh_files
-    from kittishape.datasets.simcars import _training_lidar
+    from kittishape.datasets.simcars import training_lidar
     from kittishape.sim.partials import lidar_views
 
     cars = []
     for f in mesh_files(folder):
         md = mesh_draw(f, draw, seed)
-        views = lidar_views(md.car, md.rng, n_views=n_frames, lidar=_training_lidar())
+        views = lidar_views(md.car, md.rng, n_views=n_frames, lidar=training_lidar())
         cars.append(EvalCar("meshes", md.name, views, md.gt.astype(np.float32),
                             md.gt2.astype(np.float32), md.car.dims))
     return cars

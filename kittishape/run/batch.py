@@ -34,18 +34,17 @@ from kittishape.datasets.kitti_tracking import check_root
 from kittishape.errors import NoTracksError, UserError
 from kittishape.formats.kitti import velodyne_dir
 from kittishape.methods import CompletionMethod
+from kittishape.progress import Say, print_message
 from kittishape.run.config import PipelineConfig, load_method, resolve_weights
-from kittishape.run.pipeline import (
+from kittishape.run.pipeline import StreamStats
+from kittishape.run.results import RunSummary
+from kittishape.run.sequence import (
     FolderError,
-    RunSummary,
-    Say,
     SequencePlan,
-    StreamStats,
     plan_sequence,
-    print_message,
     stream_tracklets,
 )
-from kittishape.run.pipeline import finish_sequence as _finish
+from kittishape.run.sequence import finish_sequence as _finish
 from kittishape.run.tables import write_summary
 from kittishape.tracking.tracklets import Tracklet
 

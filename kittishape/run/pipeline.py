@@ -4,12 +4,8 @@ At each frame the boxes of all live tracklets are cropped from one scan read and
 batches of ``batch_size``; each completed frame is written (:mod:`kittishape.run.records`) and
 scored (:mod:`kittishape.run.scoring`), and a tracklet's ``track.json`` is written after its
 last frame. Around the stream: the results folder (:mod:`kittishape.run.results`), the tables
-(:mod:`kittishape.run.tables`), the settings (:mod:`kittishape.run.config`).
-
-:meth:`CompletionPipeline.run` is the whole job for one sequence. A batch run
-(:mod:`kittishape.run.batch`) calls one function per unit of work instead, in any process:
-:func:`plan_sequence` (tracks, output folder, what is left to do), :func:`stream_tracklets`
-(some of the pending tracklets), :func:`finish_sequence` (tables, ``run.json``).
+(:mod:`kittishape.run.tables`), the settings (:mod:`kittishape.run.config`); the units of work
+that drive it (:mod:`kittishape.run.sequence`).
 
 Only ``ok`` frames change a tracklet's state.
 """
@@ -21,7 +17,7 @@ import zlib
 from collections import defaultdict, deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import nullcontext
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -405,74 +401,6 @@ class CompletionPipeline:
         t = time.perf_counter()
         scores.add(rec, points, observed, output, scale, tl.track_id, tl.key)
         self.timings["figures_s"] += time.perf_counter() - t
-
-
-def run_sequence(cfg: PipelineConfig, points: int | None = None, quiet: bool = True,
-                 overwrite: bool = False, strict: bool = False) -> RunSummary:
-    """Complete one sequence into ``cfg.out / SSSS`` (the whole job: the folder's lock, the
-    stream, the tables); a rerun resumes. The library's ``kittishape complete --seq S``.
-
-    Args:
-        points: input points per frame [default: the method's input size (the network's),
-            else ``cfg.crop.n_points``], as ``complete --points``.
-    """
-    method = load_method(cfg)
-    n = points or method.input_points or cfg.crop.n_points
-    cfg = replace(cfg, crop=replace(cfg.crop, n_points=n))
-    return CompletionPipeline(cfg, quiet=quiet, overwrite=overwrite, strict=strict,
-                              method=method).run()
-
-
-# ------------------------------------------------------------------ the units of a batch run
-@dataclass
-class SequencePlan:
-    """A sequence made ready by :func:`plan_sequence`."""
-
-    tracklets: list[Tracklet]
-    pending: set[str]  # keys of the tracklets left to do
-    skipped: int  # finished tracklets found
-    label: str  # the progress bar's
-
-
-def plan_sequence(cfg: PipelineConfig, method: CompletionMethod, quiet: bool, overwrite: bool,
-                  strict: bool, say: Say) -> SequencePlan:
-    """Read a sequence's calib and tracks (NoTracksError / UserError: this sequence fails),
-    then check and set up its results folder (UserError: the run stops)."""
-    p = CompletionPipeline(cfg, quiet=quiet, overwrite=overwrite, method=method,
-                           strict=strict, say=say, lock=False)
-    tracklets = p.tracklets
-    try:
-        pending = {t.key for t in p.prepare()}
-    except UserError as e:
-        raise FolderError(str(e)) from None
-    return SequencePlan(tracklets, pending, p.skipped, p.label)
-
-
-class FolderError(UserError):
-    """A results folder that cannot take the run (other settings, a file in the way, a
-    corrupt config.json): a usage error for the whole run, not one sequence's failure."""
-
-
-def stream_tracklets(cfg: PipelineConfig, keys: list[str], method: CompletionMethod,
-                     strict: bool, say: Say, quiet: bool = True, label: str | None = None,
-                     bars: bool = True, tracklets: list[Tracklet] | None = None
-                     ) -> StreamStats:
-    """Stream the given tracklets of one sequence (pending ones, of a planned sequence)."""
-    p = CompletionPipeline(cfg, quiet=quiet, method=method, strict=strict, say=say,
-                           lock=False, tracklets=tracklets)
-    p.bars = bars
-    if label:
-        p.label = label
-    want = set(keys)
-    return p.stream([t for t in p.tracklets if t.key in want])
-
-
-def finish_sequence(cfg: PipelineConfig, stats: StreamStats, error: str | None, skipped: int,
-                    tracklets: list[Tracklet] | None = None) -> RunSummary:
-    """Write a sequence's tables and run.json from its finished tracklets."""
-    p = CompletionPipeline(cfg, quiet=True, lock=False, tracklets=tracklets)
-    p.skipped = skipped
-    return p.finish(stats, error)
 
 
 # -------------------------------------------------------------------------------- helpers

@@ -118,14 +118,14 @@ def render_frame(scene: Scene, frame: int, lidar: LidarModel, rng: np.random.Gen
         (4, 4) object → velodyne pose.
     """
     from kittishape.geometry.boxes import transform
-    from kittishape.sim.shapes import _box
+    from kittishape.sim.shapes import box_mesh
 
     rs = RayScene()
     rs.add_ground(-lidar.height)
     ex, ey, eyaw = scene.ego[frame]
     velo_world = np.linalg.inv(pose_matrix(ex, ey, lidar.height, eyaw))
     for lo, hi in scene.buildings:
-        v, t = _box(lo, hi)
+        v, t = box_mesh(lo, hi)
         rs.add(transform(v, velo_world), t)
     gid_to_track, poses = {}, {}
     for a in scene.actors:

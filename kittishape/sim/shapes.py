@@ -202,7 +202,7 @@ def generate_car(seed: int, dims: tuple[float, float, float] | None = None,
         for side in (-1, 1):
             lo = (x_m - 0.08, side * (a_m - 0.04) if side > 0 else -w / 2, z_m - 0.05)
             hi = (x_m + 0.08, w / 2 if side > 0 else -(a_m - 0.04), z_m + 0.06)
-            v, t = _box(np.minimum(lo, hi), np.maximum(lo, hi))
+            v, t = box_mesh(np.minimum(lo, hi), np.maximum(lo, hi))
             parts_v.append(v)
             parts_t.append(t)
             kinds.append(np.full(len(t), 2, np.int8))
@@ -218,7 +218,7 @@ def generate_car(seed: int, dims: tuple[float, float, float] | None = None,
             x_in, x_out = sign * (l / 2 - depth - 0.15), sign * l / 2
             lo = (min(x_in, x_out), -y_half, z_lo)
             hi = (max(x_in, x_out), y_half, z_hi)
-            v, t = _box(lo, hi)
+            v, t = box_mesh(lo, hi)
             parts_v.append(v)
             parts_t.append(t)
             kinds.append(np.full(len(t), 3, np.int8))
@@ -265,7 +265,7 @@ def _cylinder_y(r: float, width: float, centre: tuple[float, float, float], n: i
     return v + np.asarray(centre), t
 
 
-def _box(lo, hi) -> tuple[np.ndarray, np.ndarray]:
+def box_mesh(lo, hi) -> tuple[np.ndarray, np.ndarray]:
     """Closed axis-aligned box between corners ``lo`` and ``hi``."""
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     v = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])

@@ -17,7 +17,7 @@ import torch
 
 from kittishape.ops import ball_query, chamfer_distance, furthest_point_sample, knn_indices
 from kittishape.ops.chamfer import chamfer_np
-from tests.test_ops import car as car_cloud  # the tests' car-like clouds
+from tests.helpers import car as car_cloud  # the tests' car-like clouds
 
 
 def timeit(fn: Callable[[], object], reps: int) -> float:
