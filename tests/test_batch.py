@@ -117,6 +117,7 @@ def test_missing_sequences_are_a_usage_error(tiny_root, tmp_path):
 
 
 # ------------------------------------------------------------------------------ distributed
+@pytest.mark.slow
 def test_two_workers_equal_the_serial_run(sim_root, small_weights, dask_cluster, tmp_path,
                                           monkeypatch):
     """`--workers 2` (a LocalCluster of 2 processes on 127.0.0.1) and `--scheduler` give the

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 from click.testing import CliRunner
 from kittishape.cli.main import cli
@@ -26,6 +27,7 @@ def test_flops_scale_with_the_batch():
     assert model_flops(net, 3) == 3 * one
 
 
+@pytest.mark.slow
 def test_model_rows_are_consistent():
     """One row per batch size (fp32 only where bf16 is not asked for), each with the network's
     own FLOPs and measured, finite timings."""
@@ -44,6 +46,7 @@ def test_side_by_side_leaves_the_callers_thread_count():
     assert torch.get_num_threads() == before
 
 
+@pytest.mark.slow
 def test_benchmark_command_prints_both_timings():
     res = CliRunner().invoke(cli, ["benchmark", "--preset", "tiny", "--no-end-to-end",
                                    "--batches", "1,2", "--reps", "1"])

@@ -5,12 +5,11 @@ One golden file per shipped network: ``temporal_cpu`` (v1, 2048 input points) an
 golden car's own l, w, h).
 
 ``tests/data/golden_temporal_cpu.npz`` was written by the ops as they were before the neighbour
-search and FPS rewrite (commit a5df91a, docs/history.md), so an op change that moves the
-network's output
-shows up here. The input is drawn from NumPy's legacy ``RandomState`` (its stream is frozen):
-3 tracklets, 3 online steps, one with 2048 distinct points and two lifted from 700 and 300
-distinct points by repeats, as ``frames.resample`` does (FPS then picks duplicates, so its tie
-rule decides the output).
+search and FPS rewrite (commit a5df91a, docs/history.md), so an op change that moves the network's
+output shows up here. The input is drawn from NumPy's legacy ``RandomState`` (its stream is
+frozen): 3 tracklets, 3 online steps, one with 2048 distinct points and two lifted from 700 and 300
+distinct points by repeats, as ``frames.resample`` does (FPS then picks duplicates, so its tie rule
+decides the output).
 
 A first version of this input, an additive recurrence (a quasi-lattice), was dropped: it makes
 many near-equal neighbour distances, at which the former fp32-matmul distances picked neighbours

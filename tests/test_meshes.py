@@ -97,6 +97,7 @@ def test_outer_surface_leaves_out_what_cannot_be_seen(tmp_path: Path):
     assert (np.abs(far[:, [0, 2]]).max(axis=1) > 0.29).all()  # at most grazed at its edges
 
 
+@pytest.mark.slow
 def test_mesh_draws_are_seeded_and_kitti_sized():
     path = need(MESHES / "kenney_van.obj")
     a, b, a2 = mesh_draw(path, 0), mesh_draw(path, 1), mesh_draw(path, 0)

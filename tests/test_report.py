@@ -47,6 +47,7 @@ def runs(tiny_root: Path, tmp_path: Path) -> dict[str, Path]:
     return out
 
 
+@pytest.mark.slow
 def test_report_figures_for_a_tiny_run(runs: dict[str, Path], tmp_path: Path):
     acc = runs["accumulate"]
     code, text = _cli("report", acc, "-q")
@@ -90,6 +91,7 @@ def test_report_user_errors_are_one_line(runs: dict[str, Path], tmp_path: Path):
         assert len(text.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_report_of_an_older_run_without_crops(runs: dict[str, Path], tmp_path: Path):
     raw = runs["raw"]
     for p in raw.rglob("*_obs.ply"):

@@ -144,6 +144,7 @@ def test_missing_weights_is_one_clear_error(tiny_root: Path, tmp_path: Path):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 def test_embedded_default_main_job(tmp_path: Path, monkeypatch, small_weights: Path):
     """`kittishape complete --seq 17` with no root: the embedded simulated sequence."""
     monkeypatch.setenv("KITTISHAPE_CACHE", str(tmp_path / "cache"))
@@ -165,6 +166,7 @@ def test_embedded_default_main_job(tmp_path: Path, monkeypatch, small_weights: P
     assert ok.cd_gt_x1e4.notna().all()
 
 
+@pytest.mark.slow
 def test_shipped_weights_run_the_default_main_job(tmp_path: Path, monkeypatch):
     """The README's main job with the shipped network: outputs for every track, and closer to
     the true shapes than the raw crops."""

@@ -2,8 +2,8 @@
 
 ``to_csv(rows, columns, fmt)`` gives the bytes of ``pandas.DataFrame(rows, columns=columns)
 .to_csv(index=False, float_format=fmt)`` (``tests/test_formats.py`` checks it against pandas),
-so a table is the same whichever path wrote it. ``complete`` writes its tables this way: the
-pandas import (~0.2 s) was a tenth of a light method's whole run (docs/design.md, speed part 6).
+so a table is the same whichever path wrote it. ``complete`` writes its tables this way, so a
+light method's run never pays pandas' import (docs/history.md, speed part 6).
 Reading for analysis (``consistency``, ``fidelity``, reports) stays with pandas.
 
 How pandas types a column from Python values, and so how each is written: all integers (no

@@ -12,8 +12,8 @@ about the T-Net's centre, and the car is levelled (``level``: roll and pitch 0, 
 own boxes are): a full 6-DoF registration onto an
 approximate shape adds ~1.5° of spurious tilt to an upright car, and its shift follows the
 completion's extent (a completion 10 cm short moves the centre 5 cm), which made the centre
-worse on the real meshes and on real KITTI while the yaw got better everywhere (measured,
-docs/design.md). A tilted input (the paper's disturbance) is registered in 6 DoF, centre
+worse on the real meshes and on real KITTI while the yaw got better everywhere
+(docs/history.md). A tilted input (the paper's disturbance) is registered in 6 DoF, centre
 included. Corrections beyond ``max_rot_deg`` / ``max_shift`` are refused (the T-Net's pose is
 kept): ICP onto a wrong shape can slide.
 

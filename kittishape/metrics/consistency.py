@@ -17,7 +17,7 @@ from kittishape.errors import UserError
 from kittishape.formats.ply import read_ply
 from kittishape.neighbours.search import Cloud, chamfer_clouds, chamfer_np
 
-if TYPE_CHECKING:  # pandas is imported where a table is made (~0.25 s): the stream needs none
+if TYPE_CHECKING:  # pandas is imported where a table is made (a slow import): the stream needs none
     import pandas as pd
 
 GROUP = 5

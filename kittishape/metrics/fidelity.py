@@ -39,7 +39,7 @@ from kittishape.geometry.boxes import rotvec_to_matrix, undo_alignment
 from kittishape.metrics.consistency import kept_records, kept_table
 from kittishape.neighbours.search import Cloud, nn_sq_clouds
 
-if TYPE_CHECKING:  # pandas is imported where a table is made (~0.25 s): the stream needs none
+if TYPE_CHECKING:  # pandas is imported where a table is made (a slow import): the stream needs none
     import pandas as pd
 
 FUTURE = 5  # future fidelity looks this many frames ahead

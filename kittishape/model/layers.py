@@ -17,9 +17,8 @@ class PointMLP(nn.Sequential):
     bf16/AMX on CPU. :meth:`fused` is the inference path of the refiner's local feature, whose
     first layer and max-pool the fused kernels fold in: each ``Linear → LayerNorm → ReLU`` one
     ``torch.mm`` and one fused pass (:mod:`kittishape.ops.fused`). Other MLP calls stay on the
-    torch layers: fused there they were measured slower (by 6-17% of a whole step, batch 1-32),
-    and so was the encoder's concatenation folded into a per-cloud bias (no gain beyond noise
-    at batch 1-8).
+    torch layers: fused there they were slower, and so was the encoder's concatenation folded
+    into a per-cloud bias (docs/history.md).
     """
 
     def __init__(self, widths: tuple[int, ...] | list[int], last_act: bool = True) -> None:

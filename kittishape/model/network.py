@@ -23,8 +23,7 @@ TYPICAL_BOX = (0.870, 0.362, 0.337)
 
 
 # batches of up to this many rows run on one torch thread: there the pool's wake-ups cost
-# more than a second core gives (batch 1: 15.9 ms on one thread, 24-27 ms on two; batch 2:
-# 30 against 39-40; batch 4 even; batch 8: 101-105 against 81-100; docs/design.md, part 6)
+# more than a second core gives (docs/history.md, speed part 6)
 SMALL_BATCH = 2
 
 

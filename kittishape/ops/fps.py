@@ -10,8 +10,8 @@ distances 0) every further pick is index 0.
 
 Why not the ``fpsample`` package: its current release (1.0.2) has no wheel for this Python
 (it builds from source with CMake), its exact loop takes the *last* of equal maxima, and 0.3.3's
-(which has wheels) took 15 ms per 2048-point cloud, slower than the batched NumPy loop; its
-bucket variants returned another first index for ``start_idx=0``.
+(which has wheels) was slower than the batched NumPy loop; its bucket variants returned another
+first index for ``start_idx=0``.
 """
 
 from __future__ import annotations

@@ -8,10 +8,9 @@ rest in one pass per row, in place or straight into the pooled output; the refin
 feature layer (a ``Linear(3, C)`` of grouped relative coordinates) never materialises the
 groups at all. Rows are independent, so a row's result does not depend on its batch-mates.
 
-Used where measured faster than the plain layers (whole online steps, 2 cores, batch 1/8/32):
-the refiner's local feature (8-83% of a step) and its graph convolutions (up to 59%; gather-mean
-by ``embedding_bag``). The plain MLPs and the encoder stay on torch's layers: fused, they were
-no faster there.
+Used where they beat the plain layers (docs/history.md): the refiner's local feature and its
+graph convolutions (gather-mean by ``embedding_bag``). The plain MLPs and the encoder stay on
+torch's layers: fused, they were no faster there.
 
 Only for inference: float32 CPU tensors without autograd (:func:`usable`). Everything else (and
 a build without the kernel, or ``KITTISHAPE_FUSED=0``) takes the modules' plain torch layers;

@@ -20,7 +20,7 @@ inputs repeat points) are exact ties, so the copy with the smaller index comes f
   is redone by brute force. For k = 1 the trees hold each distinct point once, standing for its
   first copy, so lifted clouds cause no redos.
 - CPU without the kernel, tiny batches (``B · N · M ≤ 2¹³``, e.g. one 64-point cloud, where
-  building trees costs more than a dense pass; measured, see docs/design.md) and every other
+  building trees costs more than a dense pass; docs/history.md) and every other
   device (CUDA: no tree there): the dense reference ``knn_dense``.
 """
 

@@ -182,7 +182,7 @@ def bench_model(net: TemporalCompletionNet, batches=(1, 8, 32), reps: int = 3,
     fast = bf16_is_fast() if bf16 is None else bf16
     for prec, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
         if dtype == torch.bfloat16 and not fast:
-            continue  # no AMX / AVX512-BF16: bf16 would be ~100x slower; nothing to report
+            continue  # no AMX / AVX512-BF16: bf16 would be far slower; nothing to report
         peak = matmul_peak(dtype)
         m = _as_precision(net, dtype)
         diff, cd = (0.0, 0.0) if dtype == torch.float32 else precision_cost(net, dtype)

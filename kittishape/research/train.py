@@ -113,7 +113,7 @@ def _device(name: str) -> torch.device:
 
 def use_bf16(precision: str, dev: torch.device) -> bool:
     """bf16 autocast: ``bf16`` forces it, ``auto`` uses it where bf16 matmuls are fast here
-    (CUDA, or a CPU with AMX / AVX512-BF16; without them bf16 is ~100x slower on the CPU)."""
+    (CUDA, or a CPU with AMX / AVX512-BF16; without them bf16 is far slower on the CPU)."""
     if precision == "fp32":
         return False
     if precision == "bf16" or dev.type == "cuda":

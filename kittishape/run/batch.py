@@ -260,7 +260,7 @@ def run_batch(base: PipelineConfig, seqs: list[int], opts: BatchOptions,
         base = replace(base, weights=str(weights))
     method = cached_method(base)  # bad weights: a usage error before any work
     if method.capabilities.io_threads and not opts.quiet:
-        # the printed summary's pandas (~0.2 s) while the network runs, not after (the tables
+        # the printed summary's pandas while the network runs, not after (the tables
         # need none)
         _import_in_background("pandas")
     base = replace(base, crop=replace(base.crop, n_points=points or method.input_points or 2048))
