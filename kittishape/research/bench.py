@@ -242,7 +242,8 @@ def _peak():  # VmHWM: this process's own peak (ru_maxrss would count the parent
     except (OSError, StopIteration, ValueError):
         import resource
         kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    with open(os.environ["KITTISHAPE_PEAK_FILE"], "w") as f:
+    from kittishape import settings
+    with open(os.environ[settings.PEAK_FILE], "w") as f:
         f.write(str(kb))
 
 atexit.register(_peak)
