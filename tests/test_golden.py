@@ -5,11 +5,11 @@ One golden file per shipped network: ``temporal_cpu`` (v1, 2048 input points) an
 golden car's own l, w, h).
 
 ``tests/data/golden_temporal_cpu.npz`` was written by the ops as they were before the neighbour
-search and FPS rewrite (issue 7, commit a5df91a), so an op change that moves the network's output
-shows up here. The input is drawn from NumPy's legacy ``RandomState`` (its stream is frozen):
-3 tracklets, 3 online steps, one with 2048 distinct points and two lifted from 700 and 300
-distinct points by repeats, as ``frames.resample`` does (FPS then picks duplicates, so its tie
-rule decides the output).
+search and FPS rewrite (commit a5df91a, docs/history.md), so an op change that moves the network's
+output shows up here. The input is drawn from NumPy's legacy ``RandomState`` (its stream is
+frozen): 3 tracklets, 3 online steps, one with 2048 distinct points and two lifted from 700 and 300
+distinct points by repeats, as ``frames.resample`` does (FPS then picks duplicates, so its tie rule
+decides the output).
 
 A first version of this input, an additive recurrence (a quasi-lattice), was dropped: it makes
 many near-equal neighbour distances, at which the former fp32-matmul distances picked neighbours
@@ -37,11 +37,11 @@ TOL = 1e-4  # max |Δ| of a point coordinate, normalised units
 
 
 def golden_input(n: int = 2048) -> np.ndarray:
-    """(STEPS, B, n, 3) float32: ``kittishape.bench.fixed_input`` (noisy samples of the visible
-    faces of a car-sized box, moving a little, lifted to n points by random repeats as
+    """(STEPS, B, n, 3) float32: ``kittishape.research.bench.fixed_input`` (noisy samples of the
+    visible faces of a car-sized box, moving a little, lifted to n points by random repeats as
     ``frames.resample`` does); distinct points DISTINCT for n = 2048, the same shares of n
     otherwise."""
-    from kittishape.bench import fixed_input
+    from kittishape.research.bench import fixed_input
 
     return fixed_input(n, STEPS, tuple(k * n // 2048 for k in DISTINCT))
 

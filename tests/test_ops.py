@@ -7,9 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-import kittishape.nn_np as nn_np
+import kittishape.neighbours.search as nn_np
+import kittishape.neighbours.tree as tree_mod
+import kittishape.neighbours.xy as xy_mod
 import kittishape.ops.knn as knn_mod
 from kittishape.datasets.simcars import draw_disturbance
+from kittishape.native import fps_kernel, nn_kernel
 from kittishape.ops import (
     ball_query,
     chamfer_distance,
@@ -23,21 +26,11 @@ from kittishape.ops.ball_query import ball_query_naive
 from kittishape.ops.chamfer import chamfer_distance_naive, chamfer_np
 from kittishape.ops.fps import _fps_c, _fps_numpy, _fps_torch
 from kittishape.ops.knn import knn_indices_naive, nn_sq_dist_naive
+from tests.helpers import car
 
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 # the kernel-vs-reference checks; a build without the kernel fails test_fps_kernel_is_built only
-FPS_KERNEL = pytest.mark.skipif(fps_mod._fps_native is None, reason="the FPS kernel is not built")
-
-
-def car(b: int, n: int, seed: int, dtype=torch.float32) -> torch.Tensor:
-    """(b, n, 3) noisy points on three faces of a car-sized box (diagonal 1)."""
-    rng = np.random.default_rng(seed)
-    half = np.array([0.438, 0.175, 0.164])
-    p = rng.uniform(-1, 1, (b, n, 3)) * half
-    face = rng.integers(0, 3, (b, n))
-    for f, sign in ((0, 1), (1, -1), (2, 1)):
-        p[..., f][face == f] = sign * half[f]
-    return torch.as_tensor(p + 0.003 * rng.standard_normal(p.shape), dtype=dtype)
+FPS_KERNEL = pytest.mark.skipif(fps_kernel is None, reason="the FPS kernel is not built")
 
 
 def lifted(x: torch.Tensor, distinct: int, seed: int) -> torch.Tensor:
@@ -56,7 +49,7 @@ def _seed():
 def path(request, monkeypatch):
     """Run a test through the C grid kernel, the k-d tree path (also on small clouds) and the
     dense path."""
-    if request.param == "native" and nn_np._nn_native is None:
+    if request.param == "native" and nn_kernel is None:
         pytest.skip("the neighbour kernel is not built")
     monkeypatch.setattr(nn_np, "_NATIVE", request.param == "native")
     monkeypatch.setattr(knn_mod, "_DENSE_MAX", 1 << 40 if request.param == "dense" else 0)
@@ -88,7 +81,7 @@ def test_knn_equals_brute_force(path, name, k):
 def test_knn_at_the_network_shape():
     """The refiner's graph: 2048 × 2048, k = 9, through the tree path (the default there)."""
     p = torch.cat([car(1, 2048, 7), lifted(car(1, 2048, 8), 200, 2)])
-    assert knn_mod._use_tree(p, p)
+    assert knn_mod.use_tree(p, p)
     assert torch.equal(knn_indices(p, p, 9), knn_indices_naive(p, p, 9))
 
 
@@ -175,7 +168,7 @@ def test_nn_sq_dist_and_chamfer_equal_brute_force(path, name):
 @pytest.mark.parametrize("n", [1792, 2048])
 def test_chamfer_at_the_training_shape(n):
     a, b = car(2, n, 17), car(2, 2048, 18)
-    assert knn_mod._use_tree(a, b)
+    assert knn_mod.use_tree(a, b)
     torch.testing.assert_close(chamfer_distance(a, b), chamfer_distance_naive(a, b),
                                rtol=1e-4, atol=0)
     assert chamfer_np(a[0].double().numpy(), b[0].double().numpy()) == pytest.approx(
@@ -217,7 +210,7 @@ def test_chamfer_unbatched_and_identity():
 
 
 def test_neighbour_kernel_is_built():
-    assert nn_np._nn_native is not None, "the neighbour kernel did not build (setup.py)"
+    assert nn_kernel is not None, "the neighbour kernel did not build (setup.py)"
 
 
 def test_result_tables_import_no_torch():
@@ -226,8 +219,8 @@ def test_result_tables_import_no_torch():
     import subprocess
     import sys
 
-    code = ("import sys, kittishape.nn_np, kittishape.consistency, kittishape.fidelity; "
-            "print('torch' in sys.modules)")
+    code = ("import sys, kittishape.neighbours.search, kittishape.metrics.consistency, "
+            "kittishape.metrics.fidelity; print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 
@@ -262,7 +255,7 @@ def awkward_clouds(seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
     ]
 
 
-@pytest.mark.skipif(nn_np._nn_native is None, reason="the neighbour kernel is not built")
+@pytest.mark.skipif(nn_kernel is None, reason="the neighbour kernel is not built")
 @pytest.mark.parametrize("seed", [0, 1])
 def test_neighbour_kernel_on_awkward_clouds(seed, monkeypatch):
     """The grid prunes only: on clouds that make cell sizes or bounds awkward it still gives the
@@ -274,7 +267,7 @@ def test_neighbour_kernel_on_awkward_clouds(seed, monkeypatch):
             if k > m:
                 continue
             idx, key = nn_np.knn_np(q, r, k)
-            want_i, want_k = knn_mod._knn_dense(qt, rt, k)
+            want_i, want_k = knn_mod.knn_dense(qt, rt, k)
             assert np.array_equal(idx, want_i.numpy()) and np.array_equal(key, want_k.numpy())
         scale = float(np.ptp(r)) or 1.0
         for radius in (1e-3 * scale, 0.1 * scale, 0.7 * scale):
@@ -287,7 +280,7 @@ def test_neighbour_kernel_on_awkward_clouds(seed, monkeypatch):
             assert np.array_equal(idx, t_idx) and np.array_equal(key, t_key)
 
 
-@pytest.mark.skipif(nn_np._nn_native is None, reason="the neighbour kernel is not built")
+@pytest.mark.skipif(nn_kernel is None, reason="the neighbour kernel is not built")
 def test_neighbour_kernel_threads_change_nothing():
     x = torch.cat([car(5, 700, 30), lifted(car(3, 700, 31), 90, 4)]).double().numpy()
     one = nn_np.knn_np(x, x, 9, workers=1)
@@ -300,13 +293,13 @@ def test_neighbour_kernel_threads_change_nothing():
 
 # ---------------------------------------------------------------- the k = 1 kernel (nn_sq, chamfer)
 
-NN1 = pytest.mark.skipif(not nn_np._K1, reason="the neighbour kernel is not built")
+NN1 = pytest.mark.skipif(nn_kernel is None, reason="the neighbour kernel is not built")
 
 
 def brute_nn_sq(q: np.ndarray, r: np.ndarray) -> np.ndarray:
     """Every pair's key by the tie rule's arithmetic, the smallest per query (NumPy; 256
     queries at a time)."""
-    return np.concatenate([np.min(nn_np._keys_np(q[i:i + 256, None, :], r[None, :, :]), axis=1)
+    return np.concatenate([np.min(tree_mod.keys_np(q[i:i + 256, None, :], r[None, :, :]), axis=1)
                            for i in range(0, len(q), 256)] or [np.zeros(0)])
 
 
@@ -372,7 +365,7 @@ def test_chamfer_kernel_equals_brute_force(name):
     want_ab, want_ba = brute_nn_sq(a, b), brute_nn_sq(b, a)
     ab, ba = np.empty(len(a)), np.empty(len(b))
     for workers in (1, 2):
-        nn_np._nn_native.chamfer(np.ascontiguousarray(a), np.ascontiguousarray(b), len(a),
+        nn_kernel.chamfer(np.ascontiguousarray(a), np.ascontiguousarray(b), len(a),
                                  len(b), workers, ab, ba)
         assert np.array_equal(ab, want_ab) and np.array_equal(ba, want_ba)
         assert chamfer_np(a, b, workers=workers) == float(want_ab.mean()) + float(want_ba.mean())
@@ -416,11 +409,11 @@ def test_chamfer_np_native_and_fallback_agree(monkeypatch):
 def test_nn_sq_kernel_arguments():
     x = np.zeros((4, 3))
     with pytest.raises(ValueError, match="buffer sizes"):
-        nn_np._nn_native.nn_sq(x, x, 5, 4, np.empty(5))
+        nn_kernel.nn_sq(x, x, 5, 4, np.empty(5))
     with pytest.raises(ValueError, match="need m >= 1"):
-        nn_np._nn_native.nn_sq(x, x[:0], 4, 0, np.empty(4))
+        nn_kernel.nn_sq(x, x[:0], 4, 0, np.empty(4))
     with pytest.raises(ValueError, match="need n, m >= 1"):
-        nn_np._nn_native.chamfer(x[:0], x, 0, 4, 1, np.empty(0), np.empty(4))
+        nn_kernel.chamfer(x[:0], x, 0, 4, 1, np.empty(0), np.empty(4))
     assert nn_np.nn_sq_np(np.zeros((0, 3)), x).shape == (0,)
     assert np.isnan(nn_np.nn_sq_np(x, np.zeros((0, 3)))).all()
     with pytest.raises(ValueError, match="finite"):
@@ -463,18 +456,18 @@ def test_within_xy_equals_brute_force(seed):
         centres[b - 1, 0] = np.nan
         reach2[1] = np.inf
     for native in (True, False):
-        if native and not nn_np.native_within_xy():
+        if native and not xy_mod.native_within_xy():
             continue
-        saved, nn_np._NATIVE = nn_np._NATIVE, native
+        saved, xy_mod._NATIVE = xy_mod._NATIVE, native
         try:
-            got = nn_np.within_xy(pts, centres, reach2)
+            got = xy_mod.within_xy(pts, centres, reach2)
         finally:
-            nn_np._NATIVE = saved
+            xy_mod._NATIVE = saved
         want = brute_within_xy(pts, centres, reach2)
         assert len(got) == b and all(np.array_equal(g, w) for g, w in zip(got, want))
     if n and b > 4:
         assert len(got[1]) == n - 1 and 1 in got[0] and len(got[2]) == len(got[3]) == 0
-    assert nn_np.within_xy(pts, np.zeros((0, 2)), np.zeros(0)) == []
+    assert xy_mod.within_xy(pts, np.zeros((0, 2)), np.zeros(0)) == []
 
 
 @pytest.mark.parametrize("name", list(NN1_CLOUDS))
@@ -496,14 +489,14 @@ def test_clouds_give_nn_sq_and_chamfer_values(name):
 
 
 def test_within_xy_kernel_arguments():
-    if not nn_np.native_within_xy():
+    if not xy_mod.native_within_xy():
         pytest.skip("the neighbour kernel is not built")
     pts = np.zeros((4, 3), np.float32)
     with pytest.raises(ValueError, match="buffer sizes"):
-        nn_np._nn_native.near_xy(pts, 5, 3, np.zeros((1, 2)), np.ones(1), 1,
+        nn_kernel.near_xy(pts, 5, 3, np.zeros((1, 2)), np.ones(1), 1,
                                  np.empty(1, np.int64))
     with pytest.raises(ValueError, match="stride"):
-        nn_np._nn_native.near_xy(pts, 4, 1, np.zeros((1, 2)), np.ones(1), 1,
+        nn_kernel.near_xy(pts, 4, 1, np.zeros((1, 2)), np.ones(1), 1,
                                  np.empty(1, np.int64))
 
 
@@ -525,7 +518,7 @@ FPS_CLOUDS = fps_clouds()
 
 
 def test_fps_kernel_is_built():
-    assert fps_mod._fps_native is not None, "the C kernel did not build (setup.py)"
+    assert fps_kernel is not None, "the C kernel did not build (setup.py)"
 
 
 @FPS_KERNEL

@@ -9,9 +9,9 @@ import numpy as np
 import pandas as pd
 import pytest
 from click.testing import CliRunner
+from kittishape.cli.main import cli
 
-from cli.main import cli
-from kittishape.report import compare_figure_size, scene_figure_size, track_figure_size
+from kittishape.figures.report import compare_figure_size, scene_figure_size, track_figure_size
 
 
 def _cli(*args) -> tuple[int, str]:
@@ -47,6 +47,7 @@ def runs(tiny_root: Path, tmp_path: Path) -> dict[str, Path]:
     return out
 
 
+@pytest.mark.slow
 def test_report_figures_for_a_tiny_run(runs: dict[str, Path], tmp_path: Path):
     acc = runs["accumulate"]
     code, text = _cli("report", acc, "-q")
@@ -90,6 +91,7 @@ def test_report_user_errors_are_one_line(runs: dict[str, Path], tmp_path: Path):
         assert len(text.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_report_of_an_older_run_without_crops(runs: dict[str, Path], tmp_path: Path):
     raw = runs["raw"]
     for p in raw.rglob("*_obs.ply"):
@@ -110,7 +112,7 @@ def test_gallery_png(tmp_path: Path):
 
 
 def test_evaluation_plot(tmp_path: Path):
-    from kittishape.evaluate import write_results
+    from kittishape.research.evaluate import write_results
 
     idx = pd.MultiIndex.from_tuples([("temporal", "disturbed"), ("raw", "disturbed")],
                                     names=["method", "input"])
@@ -123,7 +125,7 @@ def test_evaluation_plot(tmp_path: Path):
 
 
 def test_real_0012_fidelity_and_scene(tmp_path: Path):
-    from tests.conftest import AB3DMOT, TRACKING, need
+    from tests.helpers import AB3DMOT, TRACKING, need
 
     need(TRACKING / "training" / "velodyne" / "0012")
     out = tmp_path / "raw"

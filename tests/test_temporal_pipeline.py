@@ -10,20 +10,15 @@ import pandas as pd
 import pytest
 import torch
 from click.testing import CliRunner
+from kittishape.cli.main import cli
 
-from cli.main import cli
-from kittishape.boxes import box_to_rect_pose, matrix_to_rotvec, rotvec_to_matrix
 from kittishape.formats.kitti import read_calib
 from kittishape.formats.ply import read_ply
-from kittishape.model.config import ModelConfig
+from kittishape.geometry.boxes import box_to_rect_pose, matrix_to_rotvec, rotvec_to_matrix
 from kittishape.model.io import save_weights
 from kittishape.model.network import TemporalCompletionNet
 from kittishape.sim.embedded import EMBEDDED_VERSION
-
-# a small net with the default 2048-point input and output, so it plugs into the pipeline as is
-SMALL = ModelConfig(tnet_widths=(8, 16), tnet_fc=(16,), enc_widths1=(8, 16), ftnet_widths=(8, 16),
-                    enc_widths2=(16, 32), code_dim=32, dec_widths=(32,), n_fe=128, ball_k=4,
-                    fe_widths=(8,), refine_widths=(16,), graph_k=4, gcn_widths=(16,))
+from tests.helpers import SMALL
 
 
 @pytest.fixture(scope="module")
@@ -149,6 +144,7 @@ def test_missing_weights_is_one_clear_error(tiny_root: Path, tmp_path: Path):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 def test_embedded_default_main_job(tmp_path: Path, monkeypatch, small_weights: Path):
     """`kittishape complete --seq 17` with no root: the embedded simulated sequence."""
     monkeypatch.setenv("KITTISHAPE_CACHE", str(tmp_path / "cache"))
@@ -170,6 +166,7 @@ def test_embedded_default_main_job(tmp_path: Path, monkeypatch, small_weights: P
     assert ok.cd_gt_x1e4.notna().all()
 
 
+@pytest.mark.slow
 def test_shipped_weights_run_the_default_main_job(tmp_path: Path, monkeypatch):
     """The README's main job with the shipped network: outputs for every track, and closer to
     the true shapes than the raw crops."""

@@ -1,6 +1,6 @@
 """Furthest point sampling.
 
-Three implementations, one result: a C kernel on the CPU (``_fps_native.c``, built by
+Three implementations, one result: a C kernel on the CPU (``native/fps.c``, built by
 ``setup.py``), the NumPy loop it replaced (the reference, and the fallback where the kernel was
 not built) and a torch loop for other devices. All three compute ``d = (dx² + dy²) + dz²`` in
 float32 and take the **first** maximum of the running minimum distance (NumPy's and torch's
@@ -10,8 +10,8 @@ distances 0) every further pick is index 0.
 
 Why not the ``fpsample`` package: its current release (1.0.2) has no wheel for this Python
 (it builds from source with CMake), its exact loop takes the *last* of equal maxima, and 0.3.3's
-(which has wheels) took 15 ms per 2048-point cloud, slower than the batched NumPy loop; its
-bucket variants returned another first index for ``start_idx=0``.
+(which has wheels) was slower than the batched NumPy loop; its bucket variants returned another
+first index for ``start_idx=0``.
 """
 
 from __future__ import annotations
@@ -19,10 +19,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-try:
-    from kittishape.ops import _fps_native
-except ImportError:  # built without a C compiler: the NumPy loop gives the same indices
-    _fps_native = None
+from kittishape.native import fps_kernel as _fps_native  # None: the NumPy loop, same indices
 
 
 def furthest_point_sample(points: torch.Tensor, k: int, start: int = 0) -> torch.Tensor:

@@ -3,15 +3,14 @@
 The network's per-point MLPs are ``Linear → LayerNorm → ReLU``; in plain torch each layer costs
 the matrix product plus four memory passes (addmm's copy of the broadcast bias, LayerNorm's
 read and write, ReLU's), and a max-pool after the last layer reads the whole activation once
-more. Here the product stays with torch (``torch.mm``, BLAS) and ``_fused_native.c`` does the
+more. Here the product stays with torch (``torch.mm``, BLAS) and ``native/fused.c`` does the
 rest in one pass per row, in place or straight into the pooled output; the refiner's first local
 feature layer (a ``Linear(3, C)`` of grouped relative coordinates) never materialises the
 groups at all. Rows are independent, so a row's result does not depend on its batch-mates.
 
-Used where measured faster than the plain layers (whole online steps, 2 cores, batch 1/8/32):
-the refiner's local feature (8-83% of a step) and its graph convolutions (up to 59%; gather-mean
-by ``embedding_bag``). The plain MLPs and the encoder stay on torch's layers: fused, they were
-no faster there.
+Used where they beat the plain layers (docs/history.md): the refiner's local feature and its
+graph convolutions (gather-mean by ``embedding_bag``). The plain MLPs and the encoder stay on
+torch's layers: fused, they were no faster there.
 
 Only for inference: float32 CPU tensors without autograd (:func:`usable`). Everything else (and
 a build without the kernel, or ``KITTISHAPE_FUSED=0``) takes the modules' plain torch layers;
@@ -21,18 +20,15 @@ the two agree to float32 rounding (the mean and variance are summed in another o
 
 from __future__ import annotations
 
-import os
 import threading
 
 import torch
 from torch import nn
 
-try:
-    from kittishape.ops import _fused_native
-except ImportError:  # built without a C compiler: the plain torch layers
-    _fused_native = None
+from kittishape import settings
+from kittishape.native import fused_kernel as _fused_native  # None: the plain torch layers
 
-_ENABLED = _fused_native is not None and os.environ.get("KITTISHAPE_FUSED", "1") != "0"
+_ENABLED = _fused_native is not None and settings.fused_enabled()
 _PAR_MIN = 1 << 16  # row values from which the kernel splits rows over the torch thread count
 
 

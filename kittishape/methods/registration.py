@@ -1,0 +1,180 @@
+"""Pose refinement by registration: the observed crop ICP'd onto the network's own completion.
+
+The T-Net regresses the alignment in one shot; its residual is largest in roll and pitch under
+the paper's ±20° disturbance. The decoder's coarse shape P_r is a whole car in the canonical
+frame computed from the shape code alone, so registering the observed points onto it (from the
+T-Net's pose) measures and removes that residual. P_r, not the refined P_f: P_f contains the
+aligned input itself (its control points), onto which ICP would stay where it started.
+
+A car on the road is upright. Where the T-Net finds the input upright (tilt below
+``tilt_gate_deg``) ICP runs about z only (yaw and translation), and only its yaw is kept, applied
+about the T-Net's centre, and the car is levelled (``level``: roll and pitch 0, as the tracker's
+own boxes are): a full 6-DoF registration onto an
+approximate shape adds ~1.5° of spurious tilt to an upright car, and its shift follows the
+completion's extent (a completion 10 cm short moves the centre 5 cm), which made the centre
+worse on the real meshes and on real KITTI while the yaw got better everywhere
+(docs/history.md). A tilted input (the paper's disturbance) is registered in 6 DoF, centre
+included. Corrections beyond ``max_rot_deg`` / ``max_shift`` are refused (the T-Net's pose is
+kept): ICP onto a wrong shape can slide.
+
+:func:`refine_pose` is the reference (one object, NumPy and cKDTree); :func:`refine_poses` runs a
+batch through the C kernel ``_nn_native.icp`` where it is built (the same loop: the grid's exact
+nearest neighbour, and Horn's quaternion rotation in place of the SVD: the same rotation), about
+ten times faster, and falls back to the reference otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from kittishape.geometry.rotations import rotation_angle, yaw_of
+from kittishape.native import nn_kernel as _nn_native  # None: refine_poses loops in NumPy
+
+_NATIVE = _nn_native is not None  # tests switch it off
+
+
+@dataclass(frozen=True)
+class PoseRefineConfig:
+    """Trimmed point-to-point ICP settings (normalised units: the box diagonal is 1)."""
+
+    iterations: int = 30
+    keep: float = 1.0  # fraction of the closest pairs used per iteration (1: every pair)
+    tol: float = 1e-5  # stop once an iteration moves the points less than this (rms)
+    tilt_gate_deg: float = 3.0  # T-Net tilt below this: yaw + translation only
+    max_rot_deg: float = 20.0
+    max_shift: float = 0.15
+    level: bool = True  # an upright car is levelled: the T-Net's roll and pitch set to 0
+
+
+def tilt_deg(rot: np.ndarray) -> float:
+    """Angle (degrees) between the canonical z axis and the input's z axis, for
+    ``canonical = rot · input + t``: 0 for an upright alignment (any yaw)."""
+    return math.degrees(math.acos(float(np.clip(rot[2, 2], -1.0, 1.0))))
+
+
+def _level(r: np.ndarray) -> np.ndarray:
+    """(B, 3, 3) the rotations about z with the yaw of each of ``r`` (B, 3, 3): roll, pitch 0."""
+    yaw = yaw_of(r)
+    c, s = np.cos(yaw), np.sin(yaw)
+    out = np.zeros_like(r)
+    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = c, -s, s, c
+    out[:, 2, 2] = 1.0
+    return out
+
+
+def _kabsch(a: np.ndarray, b: np.ndarray, upright: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid (r, t) minimising Σ‖r·a + t − b‖² for paired (K, 3) points; ``upright``: r about z."""
+    ca, cb = a.mean(0), b.mean(0)
+    a0, b0 = a - ca, b - cb
+    if upright:
+        th = math.atan2(float((a0[:, 0] * b0[:, 1] - a0[:, 1] * b0[:, 0]).sum()),
+                        float((a0[:, 0] * b0[:, 0] + a0[:, 1] * b0[:, 1]).sum()))
+        c, s = math.cos(th), math.sin(th)
+        r = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    else:
+        u, _, vt = np.linalg.svd(a0.T @ b0)
+        d = np.sign(np.linalg.det(vt.T @ u.T))
+        r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return r, cb - r @ ca
+
+
+def refine_pose(source: np.ndarray, target: np.ndarray, rot: np.ndarray, trans: np.ndarray,
+                cfg: PoseRefineConfig = PoseRefineConfig()
+                ) -> tuple[np.ndarray, np.ndarray, bool]:
+    """ICP of the input onto the canonical completion, from the T-Net's alignment.
+
+    Args:
+        source: (N, 3) the observed points in the tracker box's normalised frame.
+        target: (M, 3) the completed shape in the canonical frame (the decoder's P_r).
+        rot, trans: (3, 3), (3,) the T-Net's alignment, ``canonical = rot · input + trans``.
+
+    Returns:
+        The refined (rot, trans), and whether the refinement was accepted (False: the inputs
+        returned unchanged).
+    """
+    src = np.asarray(source, np.float64)
+    r0, t0 = np.asarray(rot, np.float64), np.asarray(trans, np.float64)
+    if len(src) < 3 or len(target) < 3:
+        return r0, t0, False
+    upright = tilt_deg(r0) < cfg.tilt_gate_deg
+    tree = cKDTree(np.asarray(target, np.float64))
+    r, t = r0, t0
+    for _ in range(cfg.iterations):
+        y = src @ r.T + t
+        d, j = tree.query(y)
+        if cfg.keep < 1.0:
+            m = d <= np.quantile(d, cfg.keep)
+            y, j = y[m], j[m]
+        dr, dt = _kabsch(y, tree.data[j], upright)
+        r, t = dr @ r, dr @ t + dt
+        moved = np.sqrt(np.mean(((y @ dr.T + dt) - y) ** 2))
+        if moved < cfg.tol:
+            break
+    rs, ts, ok = _finish(r[None], t[None], r0[None], t0[None], np.array([upright]),
+                         np.array([np.all(np.isfinite(r))]), cfg)
+    return rs[0], ts[0], bool(ok[0])
+
+
+def _finish(r: np.ndarray, t: np.ndarray, r0: np.ndarray, t0: np.ndarray, up: np.ndarray,
+            valid: np.ndarray, cfg: PoseRefineConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """After the ICP iterations, (B, 3, 3) / (B, 3) each: upright objects keep the T-Net's
+    centre (their yaw applied about it) and are levelled; corrections beyond the config's bounds,
+    non-finite results and objects not ``valid`` (B,) are refused. Returns rots, trans, accepted."""
+    if cfg.level:
+        r = np.where(up[:, None, None], _level(r), r)
+    step = r @ r0.transpose(0, 2, 1)  # the corrections, in the canonical frame
+    t = np.where(up[:, None], (step @ t0[:, :, None])[:, :, 0], t)
+    angle = np.degrees(rotation_angle(step))
+    # where the input frame's origin lands, before and after: the shift of the box centre
+    shift = np.linalg.norm((r.transpose(0, 2, 1) @ t[:, :, None] - r0.transpose(0, 2, 1)
+                            @ t0[:, :, None])[:, :, 0], axis=1)
+    ok = (valid & ~(angle > cfg.max_rot_deg) & ~(shift > cfg.max_shift)
+          & np.isfinite(r).all(axis=(1, 2)))
+    return np.where(ok[:, None, None], r, r0), np.where(ok[:, None], t, t0), ok
+
+
+def refine_poses(sources: list[np.ndarray], targets: np.ndarray, rots: np.ndarray,
+                 trans: np.ndarray, cfg: PoseRefineConfig = PoseRefineConfig(), workers: int = 1
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`refine_pose` for a batch: the iterations in the C kernel where it is built.
+
+    Args:
+        sources: B arrays (N_i, 3), each object's observed points (any N_i; fewer than 3: refused).
+        targets: (B, M, 3) the completions; rots (B, 3, 3), trans (B, 3) the T-Net's alignments.
+        workers: threads over the objects (native path).
+
+    The native path refuses an object with non-finite points (the reference raises).
+
+    Returns:
+        rots (B, 3, 3), trans (B, 3) refined (the input's where refused), accepted (B,) bool.
+    """
+    b = len(sources)
+    r0 = np.asarray(rots, np.float64).reshape(b, 3, 3)
+    t0 = np.asarray(trans, np.float64).reshape(b, 3)
+    tgt = np.ascontiguousarray(targets, np.float64).reshape(b, np.shape(targets)[-2], 3)
+    m = tgt.shape[1]
+    # trimmed ICP: the reference only (as are the empty cases, refused there)
+    if not _NATIVE or cfg.keep != 1.0 or b == 0 or m < 3:
+        out = [refine_pose(s, tgt[i], r0[i], t0[i], cfg) for i, s in enumerate(sources)]
+        if not out:
+            return r0.copy(), t0.copy(), np.zeros(0, bool)
+        return (np.stack([o[0] for o in out]), np.stack([o[1] for o in out]),
+                np.array([o[2] for o in out]))
+    n_valid = np.array([len(s) for s in sources], np.int64)
+    n = max(int(n_valid.max()), 1)
+    src = np.zeros((b, n, 3))  # rows past an object's count are never read
+    for i, s in enumerate(sources):
+        src[i, :len(s)] = s
+    # non-finite points (where cKDTree raises) would stall the grid: those objects are refused
+    finite = np.isfinite(src).all(axis=(1, 2)) & np.isfinite(tgt).all(axis=(1, 2))
+    n_valid = np.where(finite, n_valid, 0)
+    # tilt_deg per object (math.acos), so the gate decides as refine_pose's does
+    up = np.array([tilt_deg(r) < cfg.tilt_gate_deg for r in r0])
+    r, t = r0.copy(), t0.copy()
+    _nn_native.icp(src, n_valid, tgt, b, n, m, r, t, up.astype(np.int64),
+                   max(0, int(cfg.iterations)), float(cfg.tol), max(1, int(workers)))
+    return _finish(r, t, r0, t0, up, n_valid >= 3, cfg)
