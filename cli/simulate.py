@@ -33,25 +33,61 @@ def simulate(seq, root, n_frames, cars, seed, overwrite, quiet) -> None:
 
 
 @click.command("sim-report")
-@click.option("--real-root", type=click.Path(path_type=Path), required=True,
-              help="Real KITTI tracking root (e.g. ../shared/data/kitti/tracking).")
-@click.option("--real-seq", type=int, default=12, show_default=True)
-@click.option("--real-tracks", type=click.Path(path_type=Path), default=None,
+@click.option("--real-root", type=click.Path(path_type=Path, exists=True, file_okay=False),
+              required=True, help="Real KITTI tracking root (e.g. ../shared/data/kitti/tracking).")
+@click.option("--real-seq", "real_seqs", type=int, multiple=True, default=(0, 12),
+              show_default=True, help="Real sequences with scans (repeat the option).")
+@click.option("--real-tracks", type=click.Path(path_type=Path, exists=True), default=None,
               help="Real AB3DMOT results (data_0 folder) for the tracker-error comparison.")
-@click.option("--real-frames", type=int, default=30, show_default=True)
-@click.option("--object-root", type=click.Path(path_type=Path), default=None,
-              help="KITTI object training folder (velodyne/, calib/, label_2/).")
 @click.option("--sim-root", type=click.Path(path_type=Path), default=None,
               help="Simulated root [default: the embedded sequences].")
 @click.option("--sim-seq", type=int, default=17, show_default=True)
-def sim_report(real_root, real_seq, real_tracks, real_frames, object_root, sim_root, sim_seq
-               ) -> None:
-    """Realism of the simulator: points per car box vs distance, and tracker errors, for a
-    simulated sequence next to real KITTI."""
-    from kittishape.research.sim_report import sim_report as report
+@click.option("--partials", "n_partials", type=click.IntRange(0), default=32, show_default=True,
+              help="Training cars whose lidar views are measured (0: none).")
+@click.option("--sensor", type=click.Choice(["calibrated", "sim-v2"]), default="calibrated",
+              show_default=True, help="The simulator's sensor: today's, or the one before its "
+              "calibration on real scans (for before / after tables).")
+@click.option("--twin-draws", type=click.IntRange(1), default=3, show_default=True,
+              help="Replays of each real frame, each car's paint and ground redrawn.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--out", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="Also write the tables to this markdown file.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing --out file.")
+@click.option("--quiet", "-q", is_flag=True)
+def sim_report(real_root, real_seqs, real_tracks, sim_root, sim_seq, n_partials, sensor,
+               twin_draws, seed, out, overwrite, quiet) -> None:
+    """Realism of the simulator, box by box against real KITTI: points per car box by distance
+    and by the faces in view, occlusion, the window (glass) band, ground and clutter in the
+    crops, and the tracker's errors; for the real sequences, their frames replayed in the
+    simulator (twin), a simulated sequence and the training data's lidar views."""
+    from kittishape import progress
+    from kittishape.research.sim_report import report
+    from kittishape.sim.lidar import LidarModel
 
-    click.echo(report(real_root, real_seq, real_tracks, real_frames, object_root, sim_root,
-                      sim_seq))
+    if out is not None and out.exists() and not overwrite:
+        from kittishape.errors import UserError
+
+        raise UserError(f"{out} exists: pass --overwrite")
+    lidar = LidarModel() if sensor == "calibrated" else LidarModel.sim_v2()
+    if sim_root is None and sensor == "calibrated":
+        from kittishape.sim.embedded import embedded_root
+
+        sim_root = embedded_root(sim_seq, quiet=quiet)
+    from kittishape.datasets.kitti_tracking import KittiTrackingSequence
+
+    n = sum(2 * len(KittiTrackingSequence(real_root, "training", q).scan_frames)
+            for q in real_seqs)
+    if sim_root is not None:
+        n += len(KittiTrackingSequence(sim_root, "training", sim_seq).scan_frames)
+    with progress.bar(length=n, label="measuring frames", quiet=quiet) as bar:
+        text, _ = report(real_root, tuple(real_seqs), real_tracks, sim_root, sim_seq, n_partials,
+                         lidar, sensor, seed, twin_draws, progress=lambda _f: bar.update(1))
+    click.echo(text)
+    if out is not None:
+        from kittishape.formats.atomic import atomic_write_text
+
+        atomic_write_text(out, text)
+        click.echo(f"tables -> {out}", err=True)
 
 
 @click.command("sim-dims")

@@ -7,7 +7,7 @@ import open3d as o3d
 import pytest
 
 from kittishape.geometry.boxes import transform
-from kittishape.sim.lidar import LidarModel, RayScene
+from kittishape.sim.lidar import LidarModel, RayScene, ReturnModel
 from kittishape.sim.scene import pose_matrix
 from kittishape.sim.shapes import (
     KITTI_CAR_DIMS,
@@ -81,7 +81,7 @@ def test_ground_truth_is_on_the_outer_surface():
 
 
 def _car_points(dist: float, occluder: bool = False, seed: int = 0) -> int:
-    lidar = LidarModel(dropout=0.0, far_dropout=0.0)
+    lidar = LidarModel(returns=ReturnModel(no_returns=True))
     car = generate_car(3)
     rs = RayScene()
     rs.add_ground(-lidar.height)
@@ -91,7 +91,7 @@ def _car_points(dist: float, occluder: bool = False, seed: int = 0) -> int:
         front = generate_car(4)
         rs.add(transform(front.vertices, pose_matrix(dist / 2, 0.3, -lidar.height
                                                      + front.dims[2] / 2, 0.0)), front.triangles)
-    _, hit = rs.cast(lidar.directions((-0.6, 0.6)), lidar, np.random.default_rng(seed))
+    _, hit = rs.cast(lidar.rays((-0.6, 0.6)), lidar, np.random.default_rng(seed))
     return int((hit == gid).sum())
 
 
@@ -105,13 +105,16 @@ def test_scan_has_kitti_ring_structure(tmp_path):
     from kittishape.sim.scene import make_scene, render_frame
 
     scene = make_scene(1, 4, seed=1)
-    pts, counts, _ = render_frame(scene, 0, LidarModel(), np.random.default_rng(0))
+    lidar = LidarModel()
+    pts, counts, _ = render_frame(scene, 0, lidar, np.random.default_rng(0))
     assert 80_000 < len(pts) < 140_000
-    el = np.degrees(np.arctan2(pts[:, 2], np.linalg.norm(pts[:, :2], axis=1)))
-    beams = LidarModel().elevations
-    nearest = np.abs(el[:, None] - beams[None]).argmin(1)
+    # every point on one of the 64 cones z = r_xy · tan(elevation) + z0, as KITTI's points are
+    r = np.linalg.norm(pts[:, :2], axis=1).astype(np.float64)
+    cone = r[:, None] * np.tan(np.radians(lidar.elevations))[None] + np.asarray(lidar.beam_z)
+    off = np.abs(pts[:, 2:3] - cone)
+    nearest = off.argmin(1)
     assert len(np.unique(nearest)) == 64
-    assert np.abs(el - beams[nearest]).max() < 0.05  # every point on one of the 64 rings
+    assert off.min(1).max() < 5e-3  # metres (float32 points up to 80 m)
     assert np.linalg.norm(pts[:, :3], axis=1).max() <= 80.5
     assert sum(counts.values()) > 0
 

@@ -1,10 +1,15 @@
 """The simulated car dataset: generation into shards, and the training loader.
 
-Layout: ``ROOT/{train,val,test}/shard_KKKK.npz``; each shard holds ``SHARD`` shapes with
-``gt`` (S, 2048, 3) float32, ``gt16k`` optional, and for ``lidar`` and ``depth`` the concatenated
-views ``<kind>_pts`` (P, 3) float16 with counts ``<kind>_n`` (S, 16). Shapes are split by seed
-(train / val / test never share a car). Pose disturbance is drawn at load time, independently
-per frame and per epoch.
+Layout: ``ROOT/{train,val,test}/shard_KKKK.npz`` and ``ROOT/identity.json`` (the simulator
+version and the generation settings: a folder made by another simulator is refused, never
+topped up). Each shard holds ``SHARD`` shapes with ``gt`` (S, 2048, 3) float32, ``gt16k``
+optional, and for ``lidar`` and ``depth`` the concatenated views ``<kind>_pts`` (P, 3) float16
+with counts ``<kind>_n`` (S, 16); for ``lidar`` also each view's context (the road and
+neighbours' returns near the box, ``lidar_ctx_pts`` / ``lidar_ctx_n``), its distance
+``lidar_dist`` (m) and the share of the car its neighbours leave visible ``lidar_vis``.
+Shapes are split by seed (train / val / test never share a car). Pose disturbance is drawn at
+load time, independently per frame and per epoch; crops of the ``none`` and ``kitti`` models
+are cut from the view with its context, as the pipeline cuts a scan.
 """
 
 from __future__ import annotations
@@ -37,10 +42,41 @@ SPLIT_BASE = {"train": 1_000_000, "val": 2_000_000, "test": 3_000_000}
 def training_lidar():
     from kittishape.sim.lidar import LidarModel
 
-    # the settings the shipped weights were trained with (more dropout than the sequence
-    # simulator's KITTI-calibrated defaults: sparser, harder training partials); pinned so that
-    # make-data regenerates the same data
-    return LidarModel(dropout=0.06, far_dropout=0.25)
+    # the calibrated sensor (sim-v3); the v1-v6 weights were trained on sim-v2's parametric
+    # HDL-64E with dropout 0.06 + 0.25 at 80 m, which git history keeps
+    return LidarModel()
+
+
+def data_identity(seed: int, dense: bool) -> dict:
+    """What a make-data folder's shards depend on, beside the split sizes."""
+    from kittishape.sim.lidar import SIM_VERSION
+
+    return {"format": "kittishape-simcars", "sim_version": SIM_VERSION, "seed": int(seed),
+            "shard": SHARD, "dense": bool(dense)}
+
+
+def check_identity(root: Path, seed: int, dense: bool) -> None:
+    """Write ``ROOT/identity.json``, or refuse a folder whose shards another simulator, seed
+    or setting made (:class:`~kittishape.errors.UserError`): a rerun tops up only its own."""
+    import json
+
+    from kittishape.errors import UserError
+    from kittishape.formats.atomic import atomic_write_text
+
+    want = data_identity(seed, dense)
+    path = Path(root) / "identity.json"
+    if path.is_file():
+        have = json.loads(path.read_text(encoding="utf-8"))
+        if have != want:
+            diff = ", ".join(f"{k} {have.get(k)!r} (now {v!r})" for k, v in want.items()
+                             if have.get(k) != v)
+            raise UserError(f"{root} was made with {diff}: use another --out")
+        return
+    if any(Path(root).glob("*/shard_*.npz")):
+        raise UserError(f"{root} holds shards without identity.json (made before sim-v3): "
+                        "use another --out")
+    Path(root).mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(want, indent=2) + "\n")
 
 
 def shape_seed(split: str, index: int, seed: int = 0) -> int:
@@ -51,11 +87,12 @@ def shape_seed(split: str, index: int, seed: int = 0) -> int:
 def make_shard(split: str, shard: int, n_shapes: int, seed: int = 0, dense: bool = False
                ) -> dict[str, np.ndarray]:
     """Generate one shard's arrays (see module docstring)."""
-    from kittishape.sim.partials import depth_views, lidar_views
+    from kittishape.sim.partials import depth_views, lidar_trajectory
     from kittishape.sim.shapes import generate_car, ground_truth_points
 
     out: dict[str, list] = {k: [] for k in ("gt", "gt16k", "dims", "seeds", "lidar_pts", "lidar_n",
-                                            "depth_pts", "depth_n")}
+                                            "depth_pts", "depth_n", "lidar_ctx_pts",
+                                            "lidar_ctx_n", "lidar_dist", "lidar_vis")}
     for i in range(n_shapes):
         s = shape_seed(split, shard * SHARD + i, seed)
         car = generate_car(s)
@@ -66,10 +103,14 @@ def make_shard(split: str, shard: int, n_shapes: int, seed: int = 0, dense: bool
             out["gt16k"].append(ground_truth_points(car, 16384, seed=s + 1) / diag)
         out["dims"].append(car.dims)
         out["seeds"].append(s)
-        lidar = lidar_views(car, rng, lidar=training_lidar())
-        for kind, views in (("lidar", lidar), ("depth", depth_views(car, rng))):
+        traj = lidar_trajectory(car, rng, lidar=training_lidar())
+        for kind, views in (("lidar", [v.points for v in traj]), ("depth", depth_views(car, rng))):
             out[f"{kind}_pts"].extend(views)
             out[f"{kind}_n"].append([len(v) for v in views])
+        out["lidar_ctx_pts"].extend(v.context for v in traj)
+        out["lidar_ctx_n"].append([len(v.context) for v in traj])
+        out["lidar_dist"].append([v.distance for v in traj])
+        out["lidar_vis"].append([v.visible for v in traj])
     arrays = {
         "gt": np.asarray(out["gt"], np.float32),
         "dims": np.asarray(out["dims"], np.float32),
@@ -77,15 +118,18 @@ def make_shard(split: str, shard: int, n_shapes: int, seed: int = 0, dense: bool
     }
     if dense:
         arrays["gt16k"] = np.asarray(out["gt16k"], np.float32)
-    for kind in ("lidar", "depth"):
-        arrays[f"{kind}_pts"] = np.concatenate(out[f"{kind}_pts"]).astype(np.float16)
+    for kind in ("lidar", "depth", "lidar_ctx"):
+        arrays[f"{kind}_pts"] = np.concatenate(out[f"{kind}_pts"]).reshape(-1, 3).astype(np.float16)
         arrays[f"{kind}_n"] = np.asarray(out[f"{kind}_n"], np.int32)
+    arrays["lidar_dist"] = np.asarray(out["lidar_dist"], np.float32)
+    arrays["lidar_vis"] = np.asarray(out["lidar_vis"], np.float32)
     return arrays
 
 
 def write_split(root: Path, split: str, n_shapes: int, seed: int = 0, workers: int = 1,
                 dense: bool = False, progress=None) -> int:
     """Generate the shards of a split that are not on disk yet (resumable). Returns shards made."""
+    check_identity(root, seed, dense)
     root = Path(root) / split
     root.mkdir(parents=True, exist_ok=True)
     jobs = []
@@ -120,8 +164,9 @@ def _shard_job(job: tuple) -> None:
 def _load_shard(path: str) -> dict[str, np.ndarray]:
     # cached: evaluation builds many datasets over the same shards (read-only afterwards)
     sh = dict(np.load(path))
-    for k in ("lidar", "depth"):
-        sh[f"{k}_off"] = np.concatenate([[0], np.cumsum(sh[f"{k}_n"].ravel())])
+    for k in ("lidar", "depth", "lidar_ctx"):
+        if f"{k}_n" in sh:  # shards made before sim-v3 have no context
+            sh[f"{k}_off"] = np.concatenate([[0], np.cumsum(sh[f"{k}_n"].ravel())])
     return sh
 
 
@@ -178,6 +223,17 @@ class SimCarsDataset(torch.utils.data.Dataset):
         a, b = sh[f"{kind}_off"][flat], sh[f"{kind}_off"][flat + 1]
         return sh[f"{kind}_pts"][a:b].astype(np.float32)
 
+    def context(self, item: int, v: int) -> np.ndarray:
+        """(c, 3) float32 the road and neighbours' returns near lidar view ``v`` (true
+        normalised frame; empty for data made before sim-v3)."""
+        s, i = self.index[item]
+        sh = self.shards[s]
+        if "lidar_ctx_off" not in sh:
+            return np.zeros((0, 3), np.float32)
+        flat = i * sh["lidar_ctx_n"].shape[1] + v
+        a, b = sh["lidar_ctx_off"][flat], sh["lidar_ctx_off"][flat + 1]
+        return sh["lidar_ctx_pts"][a:b].astype(np.float32)
+
     def gt(self, item: int) -> np.ndarray:
         s, i = self.index[item]
         return self.shards[s]["gt"][i]
@@ -193,11 +249,15 @@ class SimCarsDataset(torch.utils.data.Dataset):
         kind = self.kind if self.kind != "mix" else ("lidar" if rng.random() < 0.6 else "depth")
         n_views = self.shards[self.index[item][0]][f"{kind}_n"].shape[1]
         start = 0 if self.first_frames else int(rng.integers(0, n_views - self.n_frames + 1))
-        views = [self.view(item, kind, v) for v in range(start, start + self.n_frames)]
+        frames = range(start, start + self.n_frames)
+        views = [self.view(item, kind, v) for v in frames]
         model = pick_model(self.error, rng) if self.disturb else "none"
+        context = None
+        if kind == "lidar" and self.disturb and model != "paper":
+            context = [self.context(item, v) for v in frames]
         return observe(views, self.gt(item), self.dims(item), model, rng, self.n_points,
                        crop=CropSpec() if self.disturb else None, n_input=self.n_input,
-                       noise=self.noise)
+                       noise=self.noise, context=context)
 
     def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
         ob = self.observation(item)

@@ -15,10 +15,13 @@ import tempfile
 from pathlib import Path
 
 from kittishape import settings
+from kittishape.sim.lidar import SIM_VERSION
 
-EMBEDDED_VERSION = "sim-v2"  # v2: the widened procedural car space
+# the cache folder's name: a new simulator (v3: the sensor calibrated on real KITTI) is a new
+# folder, so a sequence another simulator made is never reused
+EMBEDDED_VERSION = SIM_VERSION
 EMBEDDED_FRAMES = 40
-EMBEDDED_CARS = 6
+EMBEDDED_CARS = 10  # parked rows that hide each other, as KITTI's streets
 
 
 def cache_dir() -> Path:

@@ -102,7 +102,8 @@ def _resample_idx(k: int, n: int, rng: np.random.Generator) -> np.ndarray:
 def observe(views: list[np.ndarray], gt: np.ndarray, dims: tuple[float, float, float],
             model: str, rng: np.random.Generator, n_points: int,
             crop: CropSpec | None = CropSpec(), n_input: int | None = None,
-            noise: TrackerNoise = TrackerNoise(), distance: float | None = None) -> Observation:
+            noise: TrackerNoise = TrackerNoise(), distance: float | None = None,
+            context: list[np.ndarray] | None = None) -> Observation:
     """See ``views`` (each (k, 3), true normalised frame) through boxes drawn from ``model``.
 
     Args:
@@ -114,6 +115,8 @@ def observe(views: list[np.ndarray], gt: np.ndarray, dims: tuple[float, float, f
         n_input: keep at most this many distinct points per view before lifting (Table IX).
         distance: the car's range in metres for the ``kitti`` centre error (default: drawn
             uniform in [10, 45] m per car, where KITTI's tracked cars mostly are).
+        context: per view (c_k, 3) other returns near the box (the road, neighbours; true
+            normalised frame), cut with the view by a cropping model's box.
     """
     if model not in ERROR_MODELS:
         raise ValueError(f"unknown pose-error model {model!r} (choose from {ERROR_MODELS})")
@@ -150,11 +153,16 @@ def observe(views: list[np.ndarray], gt: np.ndarray, dims: tuple[float, float, f
         a = v.astype(np.float64) / scale  # true normalised → canonical (/ tracker diagonal)
         q = a @ r_e[k].T + t_e[k]
         if do_crop:
-            qm = q * d_t
+            if context is not None and len(context[k]):
+                a_all = np.concatenate([a, context[k].astype(np.float64) / scale])
+                q_all = a_all @ r_e[k].T + t_e[k]
+            else:
+                a_all, q_all = a, q
+            qm = q_all * d_t
             keep = np.all(np.abs(qm) <= half + crop.margin, axis=1)
             keep &= qm[:, 2] >= -half[2] + crop.ground
             if keep.sum() >= crop.min_points:
-                a, q = a[keep], q[keep]
+                a, q = a_all[keep], q_all[keep]
         if n_input is not None and len(q) > n_input:
             sel = rng.choice(len(q), n_input, replace=False)
             a, q = a[sel], q[sel]

@@ -25,6 +25,7 @@ class Actor:
     car: CarMesh
     poses: np.ndarray  # (F, 3)
     kind: str
+    paint: float = 3e4  # the paint's return strength (:class:`~kittishape.sim.lidar.ReturnModel`)
 
 
 @dataclass
@@ -49,36 +50,55 @@ def _integrate(x: float, y: float, yaw: float, speed: float, yaw_rate: np.ndarra
     return out
 
 
-def make_scene(n_frames: int, n_cars: int, seed: int) -> Scene:
-    """A random but plausible scene: cars ahead, oncoming, parked and turning at 5–60 m."""
+def make_scene(n_frames: int, n_cars: int, seed: int, lidar: LidarModel | None = None) -> Scene:
+    """A random but plausible scene: cars ahead, oncoming and turning at 5–60 m, and rows of
+    parked cars along both kerbs (:func:`~kittishape.sim.partials.parked_gap`), which hide
+    each other as real parked rows do."""
+    from kittishape.sim.partials import parked_gap
+
+    returns = (lidar or LidarModel()).returns
     rng = np.random.default_rng(seed)
     ego_speed = rng.choice([0.0, rng.uniform(3.0, 12.0)], p=[0.3, 0.7])
     ego = _integrate(0.0, 0.0, 0.0, ego_speed, np.zeros(n_frames))
     actors: list[Actor] = []
-    kinds = ["ahead", "oncoming", "parked", "parked", "turning", "ahead", "oncoming", "parked"]
+    kinds = ["parked", "ahead", "parked", "oncoming", "parked", "turning", "parked", "ahead"]
     taken: list[tuple[float, float]] = []
+    rows: dict[int, tuple[float, float, float]] = {}  # kerb side → (x, lateral, length) last
     for i in range(n_cars):
         kind = kinds[i % len(kinds)] if i < len(kinds) else str(rng.choice(kinds))
         car = generate_car(int(rng.integers(1 << 30)))
+        paint = returns.draw_paint(rng)
         rate = np.zeros(n_frames)
+        if kind == "parked":  # the next car of a row along a kerb, bumper gaps as KITTI's
+            side = int(rng.choice([-1, 1]))
+            if side in rows:
+                px, lane, pl = rows[side]
+                x0 = px + (pl + car.dims[0]) / 2 + parked_gap(rng)
+            else:
+                # the right kerb beside the ego's lane, the left one beyond the oncoming lane
+                lane = -rng.uniform(3.0, 4.0) if side < 0 else rng.uniform(6.0, 7.0)
+                x0 = ego[0, 0] + rng.uniform(5.0, 20.0)
+            rows[side] = (x0, lane, car.dims[0])
+            yaw = rng.choice([0.0, math.pi]) + rng.normal(0, 0.03)
+            taken.append((x0, lane))
+            actors.append(Actor(i + 1, car, _integrate(x0, lane, yaw, 0.0, rate), kind, paint))
+            continue
         for _ in range(50):
             dist = rng.uniform(5.0, 60.0)
             if kind == "ahead":
-                lane, yaw, v = rng.choice([0.0, 3.5]), 0.0, max(ego_speed + rng.normal(0, 2), 0)
+                lane, yaw, v = 0.0, 0.0, max(ego_speed + rng.normal(0, 2), 0)
             elif kind == "oncoming":
-                lane, yaw, v = rng.choice([-3.5, -7.0]), math.pi, rng.uniform(4.0, 12.0)
-            elif kind == "parked":
-                lane = rng.choice([-1, 1]) * rng.uniform(6.5, 8.5)
-                yaw, v = rng.choice([0.0, math.pi]) + rng.normal(0, 0.05), 0.0
+                lane, yaw, v = 3.5, math.pi, rng.uniform(4.0, 12.0)
             else:  # turning: drives on a side lane and turns off with a constant yaw rate
-                lane, yaw, v = rng.choice([3.5, -3.5]), rng.choice([0.0, math.pi]), 5.0
+                lane = float(rng.choice([0.0, 3.5]))
+                yaw, v = (0.0 if lane == 0.0 else math.pi), 5.0
                 k0 = int(rng.integers(0, max(n_frames // 2, 1)))
                 rate[k0:k0 + 15] = rng.choice([-1, 1]) * math.radians(rng.uniform(30, 60))
             x0 = ego[0, 0] + dist
             if all(abs(x0 - a) > 7.0 or abs(lane - b) > 2.0 for a, b in taken):
                 break
         taken.append((x0, lane))
-        actors.append(Actor(i + 1, car, _integrate(x0, lane, yaw, v, rate), kind))
+        actors.append(Actor(i + 1, car, _integrate(x0, lane, yaw, v, rate), kind, paint))
     buildings = []
     for side in (-1, 1):  # facades along the road give the upper beams something to hit
         x = -40.0
@@ -118,6 +138,7 @@ def render_frame(scene: Scene, frame: int, lidar: LidarModel, rng: np.random.Gen
         (4, 4) object → velodyne pose.
     """
     from kittishape.geometry.boxes import transform
+    from kittishape.sim.lidar import OTHER
     from kittishape.sim.shapes import box_mesh
 
     rs = RayScene()
@@ -126,15 +147,15 @@ def render_frame(scene: Scene, frame: int, lidar: LidarModel, rng: np.random.Gen
     velo_world = np.linalg.inv(pose_matrix(ex, ey, lidar.height, eyaw))
     for lo, hi in scene.buildings:
         v, t = box_mesh(lo, hi)
-        rs.add(transform(v, velo_world), t)
+        rs.add(transform(v, velo_world), t, OTHER)
     gid_to_track, poses = {}, {}
     for a in scene.actors:
         m = car_to_velo(scene, a, frame, lidar)
         poses[a.track_id] = m
         if np.linalg.norm(m[:2, 3]) > lidar.max_range + 5:
             continue
-        gid_to_track[rs.add(transform(a.car.vertices, m), a.car.triangles)] = a.track_id
-    pts, gid = rs.cast(lidar.directions(), lidar, rng)
+        gid_to_track[rs.add_car(a.car, m, a.paint)] = a.track_id
+    pts, gid = rs.cast(lidar.rays(), lidar, rng)
     counts = {a.track_id: 0 for a in scene.actors}
     for g, n in zip(*np.unique(gid, return_counts=True)):
         if int(g) in gid_to_track:

@@ -31,7 +31,7 @@ from kittishape.formats.kitti import (
     write_velodyne,
 )
 from kittishape.geometry.boxes import box_corners, rect_pose_to_box, transform
-from kittishape.sim.lidar import LidarModel
+from kittishape.sim.lidar import SIM_VERSION, LidarModel
 from kittishape.sim.scene import make_scene, render_frame
 from kittishape.sim.shapes import ground_truth_points
 from kittishape.sim.tracker import simulate_tracks
@@ -93,7 +93,7 @@ def simulate_sequence(root: Path, seq: int, n_frames: int = 40, n_cars: int = 6,
     base = Path(root) / "training"
     name = f"{seq:04d}"
     rng = np.random.default_rng([seed, seq])
-    scene = make_scene(n_frames, n_cars, int(rng.integers(1 << 30)))
+    scene = make_scene(n_frames, n_cars, int(rng.integers(1 << 30)), lidar)
     calib = KITTI_CALIB
     gt_rows: list[TrackRow] = []
     counts: dict[tuple[int, int], int] = {}
@@ -121,7 +121,7 @@ def simulate_sequence(root: Path, seq: int, n_frames: int = 40, n_cars: int = 6,
         _save_npy(base / "shapes" / name / f"{tid:04d}.npy", pts.astype(np.float32))
     for trk_id, gt_id in id_map.items():
         _save_npy(base / "shapes" / name / f"{trk_id:04d}.npy", shapes[gt_id].astype(np.float32))
-    meta = {"seq": seq, "seed": seed, "frames": n_frames,
+    meta = {"seq": seq, "seed": seed, "frames": n_frames, "sim_version": SIM_VERSION,
             "cars": [{"track_id": a.track_id, "kind": a.kind, "style": a.car.style,
                       "dims_lwh": [round(d, 4) for d in a.car.dims], "shape_seed": a.car.seed}
                      for a in scene.actors],

@@ -66,6 +66,8 @@ class CarMesh:
         vertices: (V, 3) float64 metres; triangles: (T, 3) int32, outward-facing.
         part: (T,) int8 per triangle: 0 body, 1 wheel, 2 mirror, 3 bumper.
         dims: (l, w, h) of the box the mesh fits, metres.
+        glass: (T,) bool, the body's windows (side glass, windscreen, rear window); None for
+            meshes without that knowledge (all paint to the lidar).
     """
 
     vertices: np.ndarray
@@ -74,6 +76,17 @@ class CarMesh:
     dims: tuple[float, float, float]
     style: str
     seed: int
+    glass: np.ndarray | None = None
+
+    def surface_kinds(self) -> np.ndarray:
+        """(T,) int8 the lidar's surface class per triangle (:mod:`kittishape.sim.lidar`):
+        tyres for the wheels, glass for the windows, paint for the rest."""
+        from kittishape.sim.lidar import GLASS, PAINT, TYRE
+
+        kind = np.where(self.part == 1, TYRE, PAINT).astype(np.int8)
+        if self.glass is not None:
+            kind[self.glass] = GLASS
+        return kind
 
     def parts(self, which: int) -> tuple[np.ndarray, np.ndarray]:
         """Vertices and re-indexed triangles of one part kind."""
@@ -182,6 +195,7 @@ def generate_car(seed: int, dims: tuple[float, float, float] | None = None,
                 z = np.where(lift, np.maximum(z, min(arch, zc - 0.02)), z)
         verts[i, :, 0], verts[i, :, 1], verts[i, :, 2] = x, y, z
     body_v, body_t = _loft(verts)
+    body_glass = _windows(body_v, body_t, xs, top, z_belt, h)
 
     parts_v, parts_t, kinds = [body_v], [body_t], [np.zeros(len(body_t), np.int8)]
     y_wheel = min(half_w - t_wheel / 2 + 0.015, w / 2 - t_wheel / 2)
@@ -225,7 +239,20 @@ def generate_car(seed: int, dims: tuple[float, float, float] | None = None,
     offs = np.cumsum([0] + [len(v) for v in parts_v[:-1]])
     vertices = np.concatenate(parts_v)
     triangles = np.concatenate([t + o for t, o in zip(parts_t, offs)]).astype(np.int32)
-    return CarMesh(vertices, triangles, np.concatenate(kinds), (l, w, h), style, seed)
+    glass = np.zeros(len(triangles), bool)
+    glass[:len(body_t)] = body_glass
+    return CarMesh(vertices, triangles, np.concatenate(kinds), (l, w, h), style, seed, glass)
+
+
+def _windows(v: np.ndarray, t: np.ndarray, xs: np.ndarray, top: np.ndarray, z_belt: float,
+             h: float) -> np.ndarray:
+    """(T,) bool: the body triangles that are glass — above the belt line where the cabin
+    rises well above it (not the hood or the boot lid), and not the roof (facing up)."""
+    c = v[t].mean(axis=1)
+    n = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    nz = np.abs(n[:, 2]) / np.maximum(np.linalg.norm(n, axis=1), 1e-12)
+    cabin = np.interp(c[:, 0], xs, top) > z_belt + 0.22 * h
+    return cabin & (c[:, 2] > z_belt + 0.03 * h) & (nz < 0.9)
 
 
 def _loft(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
