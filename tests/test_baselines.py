@@ -90,7 +90,7 @@ def test_make_template_is_the_medoid_of_the_training_split(sim_data: Path, tmp_p
 def test_accumulate_icp_recovers_a_known_offset_between_two_frames():
     car = generate_car(3)
     diag = math.sqrt(sum(d * d for d in car.dims))
-    views = lidar_views(car, np.random.default_rng(1), n_views=2)  # two different scans
+    views = lidar_views(car, np.random.default_rng(3), n_views=2)  # two scans, ~600 points
     e = np.eye(4)  # the second tracker box is off by a known yaw and shift
     e[:3, :3] = euler_to_matrix(np.radians([0.0, 0.0, 3.0]))
     e[:3, 3] = (0.12, -0.06, 0.02)

@@ -1,5 +1,5 @@
 """The simulator calibrated on real KITTI (sim-v3): beams, returns, glass, the twin, the data's
-identity. The bands come from the real tables of docs/sim_history.md."""
+identity. The bands come from the real tables of docs/history.md."""
 
 from __future__ import annotations
 

@@ -54,7 +54,7 @@ class ReturnModel:
     with incidence (``k = glossy_power``) than rough ones (the road, tyres, a cabin's inside,
     anything else: ``k = 1``). Paint's strength is drawn per car (log-normal: cars are black,
     grey or white). Glass mostly transmits: a ray a pane does not return goes on into the
-    cabin (:class:`RayScene`). Fitted to KITTI 0000 (docs/sim_history.md).
+    cabin (:class:`RayScene`). Fitted to KITTI 0000 (docs/history.md).
     """
 
     glossy_power: float = 2.66

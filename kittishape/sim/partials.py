@@ -83,7 +83,7 @@ def lidar_trajectory(car: CarMesh, rng: np.random.Generator, n_views: int = N_VI
     cars in a row with the target (``neighbours``: their probabilities), and with probability
     ``lane`` one more in the next lane on the sensor's side, level with it give or take 8 m;
     they move with the target. Their shares were set so that the views' visible shares match
-    how often KITTI labels cars occluded (docs/sim_history.md)."""
+    how often KITTI labels cars occluded (docs/history.md)."""
     l, w, h = car.dims
     diag = math.sqrt(l * l + w * w + h * h)
     paint = lidar.returns.draw_paint(rng)

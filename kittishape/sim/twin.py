@@ -28,7 +28,7 @@ CAR_TYPES = ("Car", "Van")
 @dataclass(frozen=True)
 class GroundUnderBox:
     """The road under a KITTI box, relative to the box: measured on 0000 and 0012 (a plane
-    fitted to the real ground 0.2–2.5 m around each Car box; docs/sim_history.md)."""
+    fitted to the real ground 0.2–2.5 m around each Car box; docs/history.md)."""
 
     offset: tuple[float, float] = (-0.01, 0.04)  # height over the box bottom: mean, sd (m)
     pitch: tuple[float, float] = (0.0, 0.7)  # slope along the car (°)
