@@ -8,9 +8,10 @@ one half step every ~6.8 firings (6.0 returns per degree on a solid target), rep
 Mounted 1.73 m above the ground, 80 m maximum range (KITTI clips there), Gaussian range noise.
 
 Whether a ray that hits a surface gives a return depends on what it hits
-(:class:`ReturnModel`): each triangle carries a reflectivity (car paint drawn per car, glass,
-tyres, the ground), and the detection probability falls with reflectivity × cos(incidence) /
-range², as a pulse lidar's received power does.
+(:class:`ReturnModel`): each triangle carries a surface class (paint, its strength drawn per car;
+glass, which mostly lets the ray through; tyres; the road), and the detection probability falls
+with strength × cos^k(incidence) / range², as a pulse lidar's received power does (glossy paint
+and glass falling faster with incidence than rough surfaces).
 """
 
 from __future__ import annotations
@@ -291,11 +292,14 @@ class RayScene:
         return np.c_[pts, refl].astype(np.float32), oid, kind
 
 
-# KITTI's reflectance of what it returns: cars mostly 0–0.2 (0 for a third of car points),
-# the road ~0.25, glass low; the network reads x, y, z only, so this is for the look of a scan
-_REFLECTANCE = np.array([0.08, 0.03, 0.05, 0.25, 0.3, 0.1])
+# KITTI's reflectance (0000 / 0012): car points 0 for 56% (median 0, q75 0.23, q90 0.36), the
+# road median 0.27; the network reads x, y, z only, so this is for the look of a scan
+_REFLECTANCE = np.array([0.1, 0.03, 0.05, 0.27, 0.3, 0.1])
 
 
 def _reflectance(kind: np.ndarray, cos_inc: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     base = _REFLECTANCE[kind] * (0.5 + 0.5 * np.clip(cos_inc, 0.0, 1.0))
-    return np.clip(base * rng.lognormal(0.0, 0.6, len(kind)), 0.0, 0.99).astype(np.float32)
+    spread = rng.lognormal(0.0, 0.6, len(kind))
+    refl = base * spread
+    refl[(kind == PAINT) & (spread < 1.0)] = 0.0  # KITTI reads 0 on half the paint (one draw)
+    return np.clip(refl, 0.0, 0.99).astype(np.float32)
