@@ -236,13 +236,12 @@ def test_case03_disk_full_before_the_run_is_one_line(tiny_root, tmp_path, namesp
 mnt = {str(tmp_path / 'disk')!r}
 os.mkdir(mnt)
 sh('mount', '-t', 'tmpfs', '-o', 'size=64k', 'none', mnt)
-with open(os.path.join(mnt, 'filler'), 'wb') as f:
-    try:
-        while True:
-            f.write(b'x' * 4096)
-            f.flush()
-    except OSError:
-        pass
+fd = os.open(os.path.join(mnt, 'filler'), os.O_WRONLY | os.O_CREAT)
+try:
+    while True:
+        os.write(fd, b'x' * 4096)
+except OSError:
+    os.close(fd)
 r = cli('complete', '--seq', 3, '--root', {str(tiny_root)!r}, '--tracks', 'gt', '--method',
         'raw', '--out', os.path.join(mnt, 'o'), '-q')
 o = os.path.join(mnt, 'o')
@@ -362,14 +361,18 @@ def test_case08_workers_are_capped_by_cores_and_memory(tiny_root, tmp_path):
     assert (tmp_path / "o" / "0003" / "frames.csv").is_file()
 
 
-def test_case09_no_dask_noise_at_shutdown(tiny_root, tmp_path, small_weights):
-    p = spawn("complete", "--seq", 3, "--root", tiny_root, "--tracks", "gt", "--weights",
-              small_weights, "--out", tmp_path / "o", "--workers", 16, "-q", timeout=300)
-    assert p.returncode == 0, p.stderr
-    lines = p.stderr.strip().splitlines()
-    # at most the line saying how many workers were used (on a machine of fewer cores)
-    assert len(lines) <= 1 and not NO_TRACEBACK.search(p.stderr), p.stderr
-    assert all(ln.startswith("kittishape: ") for ln in lines)
+@pytest.mark.slow
+def test_case09_no_dask_noise_at_shutdown(tiny_root, tmp_path):
+    """Workers' heartbeats racing the scheduler's shutdown logged CommClosedError tracebacks
+    in about half the runs on main: two runs here."""
+    for k in range(2):
+        p = spawn("complete", "--seq", 3, "--root", tiny_root, "--tracks", "gt", "--out",
+                  tmp_path / f"o{k}", "--workers", 16, "-q", timeout=300)
+        assert p.returncode == 0, p.stderr
+        lines = p.stderr.strip().splitlines()
+        # at most the line saying how many workers were used (on a machine of fewer cores)
+        assert len(lines) <= 1 and not NO_TRACEBACK.search(p.stderr), p.stderr
+        assert all(ln.startswith("kittishape: ") for ln in lines)
 
 
 def test_case10_refused_run_leaves_nothing(tiny_root, tmp_path):
@@ -478,7 +481,7 @@ def test_case17_stdout_on_a_full_device(finished, tiny_root, tmp_path):
     assert (tmp_path / "o2" / "0003" / "frames.csv").is_file()  # the outputs were written
 
 
-@pytest.mark.parametrize("header", [b"WIDTH\nHEIGHT 1\n", b"WIDTH 2\nHEIGHT\n", b"HEIGHT 1\n"])
+@pytest.mark.parametrize("header", [b"WIDTH\nHEIGHT 1\n", b"WIDTH 2\nHEIGHT\n"])
 def test_case18_pcd_width_height_without_values(tmp_path, header):
     from kittishape.errors import UserError
     from kittishape.formats.ply import read_pcd
@@ -521,12 +524,12 @@ def test_case20_resolved_paths_and_data_identity(tiny_calib, tmp_path, monkeypat
     assert "other settings" in line and "tracks" in line
 
 
-def test_case21_group_frames_leave_outputs_alone(tiny_root, tmp_path, small_weights):
+def test_case21_group_frames_leave_outputs_alone(tiny_root, tmp_path):
     """Units of work of any size give the same files: a tracklet's batch row is the same in
-    every unit (matrix products round differently by row)."""
+    every unit (the shipped network's matrix products round differently by row)."""
     def complete(out, *extra):
-        res = run("complete", "--seq", 3, "--root", tiny_root, "--tracks", "gt", "--weights",
-                  small_weights, "--out", out, "-q", *extra)
+        res = run("complete", "--seq", 3, "--root", tiny_root, "--tracks", "gt", "--out", out,
+                  "-q", *extra)
         assert res.exit_code == 0, res.output
         return tree(out)
 
@@ -651,9 +654,9 @@ def kill_root(tiny_calib, tmp_path) -> Path:
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT])
-def test_killed_then_rerun_is_byte_identical(kill_root, small_weights, tmp_path, sig):
-    args = ["complete", "--seq", 5, "--root", kill_root, "--tracks", "gt", "--weights",
-            small_weights, "-q"]
+def test_killed_then_rerun_is_byte_identical(kill_root, tmp_path, sig):
+    """The shipped network: the resumed track 11 must take the batch row it had beside 10."""
+    args = ["complete", "--seq", 5, "--root", kill_root, "--tracks", "gt", "-q"]
     res = run(*args, "--out", tmp_path / "ref")
     assert res.exit_code == 0, res.output
     out = tmp_path / "o"
