@@ -1,19 +1,27 @@
 """Atomic file writes: write to a temporary file in the same folder, then rename over the target.
 
-A process killed mid-write leaves at most a ``.NAME.XXXX.tmp`` file beside the target, never a
-partial target; :func:`remove_stale_temps` clears those (the pipeline calls it under its lock).
+A process killed mid-write leaves at most a ``.NAME.PID-THREAD-N.tmp`` file beside the target,
+never a partial target; :func:`remove_stale_temps` clears those, and only those (the pipeline
+calls it under its lock, in a folder it has checked is a run's). Nothing is written through a
+symbolic link: the temporary file is created new (``O_EXCL``), and the rename replaces a link at
+the target's path, never its target.
 """
 
 from __future__ import annotations
 
 import itertools
 import os
+import re
 import threading
 from pathlib import Path
 
 from kittishape.errors import UserError
 
 TEMP_SUFFIX = ".tmp"
+NAME_MAX = 255  # bytes in one path component (Linux, macOS): a temporary name is kept under it
+# what _create_temp names, exactly (the target's name may be shortened to fit NAME_MAX)
+TEMP_NAME = re.compile(r"\.(?P<name>.+)\.[0-9]+-[0-9]+-[0-9]+" + re.escape(TEMP_SUFFIX),
+                       re.DOTALL)
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -49,7 +57,8 @@ def _create_temp(path: Path) -> tuple[int, str]:
     name. The name is unique to this process, thread and call, and O_EXCL refuses one that a
     killed run left behind, so no random names are drawn; mode 0o666 under the umask, as a
     plain open() gives (what tempfile's 0o600 would need a chmod for)."""
-    head = f"{path.parent}{os.sep}.{path.name}.{os.getpid()}-{threading.get_ident()}-"
+    tag = f"{os.getpid()}-{threading.get_ident()}-"
+    head = f"{path.parent}{os.sep}.{_fit(path.name, len(tag) + 24)}.{tag}"
     made = False
     for _ in range(100):
         tmp = f"{head}{next(_calls)}{TEMP_SUFFIX}"
@@ -72,16 +81,38 @@ def _unlink(tmp: str) -> None:
         pass
 
 
-def remove_stale_temps(folder: Path) -> int:
-    """Delete the temporary files that killed writers left under ``folder``; returns how many.
+def _fit(name: str, room: int) -> str:
+    """``name``, shortened if need be so that a temporary name of it (``room`` more bytes)
+    fits in one path component."""
+    while name and len(os.fsencode(name)) + room > NAME_MAX:
+        name = name[:-1]
+    return name
 
-    Only call this while no other process writes there (under the run lock).
+
+def remove_stale_temps(folder: Path, recursive: bool = True, name: str | None = None) -> int:
+    """Delete the temporary files that killed writers of this module left under ``folder``
+    (their exact pattern: nothing else, never through a link); returns how many.
+
+    Args:
+        recursive: also in the folders below (not followed through links).
+        name: only the temporary files of this target name (e.g. ``summary.csv``).
+
+    Only call this while no other process writes there (under the run lock), in a folder that
+    is known to be a run's.
     """
     n = 0
-    for p in Path(folder).rglob(f".*{TEMP_SUFFIX}"):
-        if p.is_file():
-            p.unlink(missing_ok=True)
-            n += 1
+    for top, _dirs, files in os.walk(folder):
+        for f in files:
+            m = TEMP_NAME.fullmatch(f)
+            p = os.path.join(top, f)
+            if m and (name is None or m["name"] == name) and not os.path.islink(p):
+                try:
+                    os.unlink(p)
+                    n += 1
+                except FileNotFoundError:
+                    pass
+        if not recursive:
+            break
     return n
 
 

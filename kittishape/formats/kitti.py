@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 import re
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -23,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from kittishape.errors import BadScanError, UserError
+from kittishape.formats.files import NotReadableError, open_regular, read_regular
 
 __all__ = [
     "Calib",
@@ -45,6 +45,9 @@ __all__ = [
 _FRAME_NAME = re.compile(r"[0-9]{1,9}")
 MAX_COORD = 1e4  # metres: a scan point or box further than 10 km is corrupt data, not a car
 MAX_DIM = 100.0  # metres: the largest box side accepted
+MAX_SCAN_BYTES = 16 * 2**24  # 16.8 M points (an HDL-64E scan holds ~0.12 M): a larger file is
+# not a scan, and is refused before it is allocated
+MAX_TEXT_BYTES = 2**28  # calib, tracks, oxts: real ones are kilobytes to megabytes
 
 
 def velodyne_dir(root: Path, split: str, seq: int | None = None) -> Path:
@@ -61,12 +64,15 @@ def frame_number(path: Path) -> int | None:
 
 
 def read_text(path: Path, what: str) -> str:
-    """The UTF-8 text of a file, or a :class:`UserError` naming it (unreadable, not UTF-8)."""
+    """The UTF-8 text of a file, or a :class:`UserError` naming it (unreadable, not a regular
+    file, larger than :data:`MAX_TEXT_BYTES`, not UTF-8)."""
     path = Path(path)
     try:
-        data = path.read_bytes()
+        data = read_regular(path, MAX_TEXT_BYTES)
     except OSError as e:
         raise UserError(f"{path}: cannot read the {what} ({e.strerror or e})") from None
+    except NotReadableError as e:
+        raise UserError(f"{path}: cannot read the {what} ({e.reason})") from None
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as e:
@@ -96,14 +102,15 @@ def read_velodyne(path: Path) -> np.ndarray:
         (N, 4) float32: x, y, z in metres (velodyne frame), reflectance in [0, 1].
 
     Raises:
-        BadScanError (a :class:`UserError`): missing, unreadable, empty, size not a multiple of 16
+        BadScanError (a :class:`UserError`): missing, unreadable, not a regular file (a FIFO
+        would block), larger than :data:`MAX_SCAN_BYTES`, empty, size not a multiple of 16
         (truncated), or coordinates that are not finite numbers within 10 km.
     """
     path = Path(path)
     size, scan = 0, None
     try:
-        with open(path, "rb", buffering=0) as f:
-            size = os.fstat(f.fileno()).st_size
+        fd, size = open_regular(path, MAX_SCAN_BYTES)
+        with open(fd, "rb", buffering=0) as f:
             if size and size % 16 == 0:  # read straight into the array: no bytes object
                 scan = np.empty((size // 16, 4), "<f4")
                 size = f.readinto(memoryview(scan).cast("B"))
@@ -111,6 +118,8 @@ def read_velodyne(path: Path) -> np.ndarray:
         raise BadScanError(path, "velodyne scan not found") from None
     except OSError as e:
         raise BadScanError(path, f"cannot read the scan ({e.strerror or e})") from None
+    except NotReadableError as e:
+        raise BadScanError(path, e.reason) from None
     if not size:
         raise BadScanError(path, "empty scan file (0 B)")
     if scan is None or size != 16 * len(scan):
@@ -334,6 +343,14 @@ def read_ab3dmot(path: Path, seq: int | None = None) -> list[TrackRow]:
             path = path / f"{seq:04d}.txt"
         elif (path / f"{seq:04d}").is_dir():
             path = path / f"{seq:04d}"
+        else:
+            # sequence files (SSSS.txt, four digits) but not this one's: not a folder of
+            # per-frame files (FFFFFF.txt)
+            others = sorted(f.name for f in path.glob("[0-9][0-9][0-9][0-9].txt"))
+            if others:
+                raise UserError(f"{path}: no track file {seq:04d}.txt for sequence {seq:04d} "
+                                f"(the folder holds the files of {len(others)} other "
+                                "sequence(s))")
     if path.is_file():
         return _parse_rows(path, 18, "data_0")
     if path.is_dir():

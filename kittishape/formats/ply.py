@@ -13,6 +13,7 @@ import numpy as np
 
 from kittishape.errors import UserError
 from kittishape.formats.atomic import atomic_write_bytes
+from kittishape.formats.files import NotReadableError, read_regular
 
 
 def write_ply(path: Path, points: np.ndarray, comments: tuple[str, ...] = ()) -> None:
@@ -36,9 +37,11 @@ MAX_POINTS = 10**9  # a header claiming more is corrupt
 
 def _bytes(path: Path, what: str) -> bytes:
     try:
-        return Path(path).read_bytes()
+        return read_regular(Path(path))
     except OSError as e:
         raise UserError(f"{path}: cannot read the {what} ({e.strerror or e})") from None
+    except NotReadableError as e:
+        raise UserError(f"{path}: cannot read the {what} ({e.reason})") from None
 
 
 def _count(path: Path, word: str, what: str) -> int:
@@ -171,10 +174,10 @@ def read_pcd(path: Path) -> np.ndarray:
     if any(cnt[fields.index(c)] != 1 for c in "xyz"):
         raise UserError(f"{path}: PCD x, y, z must have COUNT 1")
     if "POINTS" in head:
-        n = _count(path, head["POINTS"][0] if len(head["POINTS"]) == 1 else "?", "POINTS")
+        n = _count(path, _one(head["POINTS"]), "POINTS")
     else:
-        wh = head.get("WIDTH", ["?"]) + head.get("HEIGHT", ["1"])
-        n = _count(path, wh[0], "WIDTH") * _count(path, wh[1], "HEIGHT")
+        n = (_count(path, _one(head.get("WIDTH", ["?"])), "WIDTH")
+             * _count(path, _one(head.get("HEIGHT", ["1"])), "HEIGHT"))
     kind = head["DATA"][0].lower() if len(head["DATA"]) == 1 else "?"
     if kind == "ascii":
         cols = np.cumsum([0, *cnt])
@@ -187,6 +190,11 @@ def read_pcd(path: Path) -> np.ndarray:
         return _binary_xyz(path, raw[pos:], dtype, n, "PCD")
     raise UserError(f"{path}: PCD DATA '{' '.join(head['DATA'])[:20]}' not supported "
                     "(ascii or binary)")
+
+
+def _one(values: list[str]) -> str:
+    """A header keyword's single value; '?' (not an integer) when it has none or several."""
+    return values[0] if len(values) == 1 else "?"
 
 
 def write_pcd(path: Path, points: np.ndarray) -> None:

@@ -265,9 +265,8 @@ def run_batch(base: PipelineConfig, seqs: list[int], opts: BatchOptions,
         _import_in_background("pandas")
     base = replace(base, crop=replace(base.crop, n_points=points or method.input_points or 2048))
     with RunLock(out) as lock:
-        if lock.stale_owner and not opts.quiet:
-            say("note", f"{out}: took over the lock of a run that died (pid "
-                        f"{lock.stale_owner.get('pid')})")
+        if lock.stale_note() and not opts.quiet:
+            say("note", lock.stale_note())
         outcomes: dict[int, SeqOutcome] = {}
         plans = _plan(base, seqs, opts, method, say, outcomes)
         if not plans and outcomes and all(o.status == "no_tracks" for o in outcomes.values()):

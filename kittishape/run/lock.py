@@ -4,6 +4,9 @@ The lock is an ``flock`` on that file, so the kernel releases it when its owner 
 dies (SIGKILL included): a lock file left by a dead process is stale and the next run takes it
 over. A second run into the same folder while the first is alive is refused with one line that
 names the owner. On file systems without ``flock`` the owner's pid is checked instead.
+
+The lock is never opened through a symbolic link (``O_NOFOLLOW``): a link in its place is
+refused, so that its target, wherever it is, is never emptied and written.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ import errno
 import json
 import os
 import socket
+import stat
 import time
 from pathlib import Path
 
@@ -24,7 +28,8 @@ class RunLock:
     """Context manager: hold ``folder/.kittishape.lock`` for the duration of a run.
 
     Attributes:
-        stale_owner: the owner record of a dead run whose lock was taken over, else None.
+        stale_owner: the owner record of a run whose lock was taken over (it no longer held
+            it), else None; :meth:`stale_note` says so in one line.
     """
 
     def __init__(self, folder: Path) -> None:
@@ -49,17 +54,15 @@ class RunLock:
             raise UserError(f"cannot create the results folder {self.folder} "
                             f"({e.strerror or e})") from None
         while True:
-            try:
-                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-            except OSError as e:
-                raise UserError(f"cannot write the lock {self.path} ({e.strerror or e})") from None
+            fd = self._open()
             if not _try_flock(fd, self.path):
                 owner = _read_owner(fd)
                 os.close(fd)
                 raise UserError(f"{self.folder} is in use by another kittishape run "
                                 f"({_describe(owner)}): wait for it, or choose another --out")
             try:  # the previous owner may have unlinked the file between our open and flock
-                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+                st, now = os.fstat(fd), os.lstat(self.path)
+                same = (st.st_dev, st.st_ino) == (now.st_dev, now.st_ino)
             except FileNotFoundError:
                 same = False
             if same:
@@ -70,18 +73,61 @@ class RunLock:
             self.stale_owner = old
         record = {"pid": os.getpid(), "host": socket.gethostname(),
                   "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, json.dumps(record).encode(), 0)
+        try:
+            os.ftruncate(fd, 0)
+            data = json.dumps(record).encode()
+            if os.pwrite(fd, data, 0) != len(data):
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        except OSError as e:  # a full disk: leave no empty lock (we hold it: no one else uses it)
+            self._fd = fd
+            self.release()
+            raise UserError(f"cannot write the lock {self.path} ({e.strerror or e})") from None
         self._fd = fd
+
+    def _open(self) -> int:
+        """The lock file's descriptor (created if need be), never through a link."""
+        flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+        try:
+            fd = os.open(self.path, flags, 0o644)
+        except OSError as e:
+            self._remove_made_folder()
+            if e.errno == errno.ELOOP or os.path.islink(self.path):
+                raise UserError(f"{self.path} is a symbolic link: remove it (a run's lock is "
+                                "never written through a link)") from None
+            raise UserError(f"cannot write the lock {self.path} ({e.strerror or e})") from None
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            raise UserError(f"{self.path} is not a regular file: remove it")
+        return fd
+
+    def stale_note(self) -> str | None:
+        """One line about the lock taken over (None if there was none): a dead run's, or one
+        whose recorded pid is alive but is not holding it (another process has that pid now)."""
+        owner = self.stale_owner
+        if not owner:
+            return None
+        pid = owner.get("pid")
+        if owner.get("host") not in (None, socket.gethostname()):
+            return (f"{self.folder}: took over the lock of pid {pid} on {owner.get('host')}, "
+                    "which no longer holds it")
+        if _alive(owner):
+            return (f"{self.folder}: took over a stale lock: pid {pid} is alive but does not "
+                    "hold it (not the kittishape run that wrote it)")
+        return f"{self.folder}: took over the lock of a run that died (pid {pid})"
 
     def release(self) -> None:
         if self._fd is None:
             return
         try:
             self.path.unlink(missing_ok=True)
+        except OSError:
+            pass  # a folder made read-only under us: the flock still goes with the descriptor
         finally:
             os.close(self._fd)  # closing releases the flock
             self._fd = None
+        self._remove_made_folder()
+
+    def _remove_made_folder(self) -> None:
         if self._made_folder:  # a run that wrote nothing leaves no folder behind
             try:
                 self.folder.rmdir()

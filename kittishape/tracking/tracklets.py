@@ -51,19 +51,14 @@ def build_tracklets(
         max_gap: largest run of missing frames that keeps one temporal state.
         frames: optional half-open frame range [a, b).
     """
-    want = {c.lower() for c in classes}
     by_id: dict[int, list[TrackRow]] = defaultdict(list)
-    for r in rows:
-        if r.type == "DontCare" or r.track_id < 0 or r.type.lower() not in want:
-            continue
-        if frames is not None and not (frames[0] <= r.frame < frames[1]):
-            continue
+    for r in _kept(rows, classes, frames):
         by_id[r.track_id].append(r)
     out: list[Tracklet] = []
     for tid in sorted(by_id):
         rs = sorted(by_id[tid], key=lambda r: r.frame)
         dedup: list[TrackRow] = []
-        for r in rs:  # a track file may repeat a frame; the later row wins
+        for r in rs:  # a track file may repeat a frame; the later row wins (repeated_rows)
             if dedup and dedup[-1].frame == r.frame:
                 dedup[-1] = r
             else:
@@ -80,3 +75,26 @@ def build_tracklets(
         for i, p in enumerate(parts):
             out.append(Tracklet(key=f"{tid}" if i == 0 else f"{tid}.{i}", track_id=tid, rows=p))
     return out
+
+
+def repeated_rows(rows: list[TrackRow], classes: tuple[str, ...] = ("Car",),
+                  frames: tuple[int, int] | None = None) -> int:
+    """How many of the rows that :func:`build_tracklets` keeps repeat a (frame, track id) seen
+    before in the file: each is overruled by the last row of its pair."""
+    seen: set[tuple[int, int]] = set()
+    n = 0
+    for r in _kept(rows, classes, frames):
+        n += (r.frame, r.track_id) in seen
+        seen.add((r.frame, r.track_id))
+    return n
+
+
+def _kept(rows: list[TrackRow], classes: tuple[str, ...], frames: tuple[int, int] | None):
+    """The rows of the wanted classes (case-insensitive, no DontCare) and frames, in order."""
+    want = {c.lower() for c in classes}
+    for r in rows:
+        if r.type == "DontCare" or r.track_id < 0 or r.type.lower() not in want:
+            continue
+        if frames is not None and not (frames[0] <= r.frame < frames[1]):
+            continue
+        yield r
