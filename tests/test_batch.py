@@ -296,7 +296,8 @@ def test_sigkill_then_rerun_equals_an_uninterrupted_run(tiny_calib, tmp_path):
     assert (out / ".kittishape.lock").exists()  # the dead run's lock is left behind
     _kill_when([*args, "--out", str(out)], lambda: any(seq_dir.glob("*/track.json")), REPO)
     assert not (seq_dir / "frames.csv").exists()  # killed mid-run
-    (seq_dir / "0010" / ".000007.ply.x1y2.tmp").write_bytes(b"half a file")  # a killed write
+    # what a killed writer leaves (its pid, thread and call in the name)
+    (seq_dir / "0010" / ".000007.ply.4242-139872-3.tmp").write_bytes(b"half a file")
     run(*args, "--out", out)
     assert tree(out) == tree(tmp_path / "ref")
     assert not (out / ".kittishape.lock").exists()
