@@ -225,7 +225,8 @@ PCD_ASCII, PCD_BINARY = _pcd_samples()
 
 @st.composite
 def mutated_blob(draw, blobs: list[bytes]) -> bytes:
-    """A valid file with its header lines edited and its bytes flipped, cut or spliced."""
+    """A valid file with its header lines edited (tokens replaced or dropped, lines dropped)
+    and its bytes flipped, cut or spliced."""
     blob = draw(st.sampled_from(blobs))
     split = blob.find(b"end_header\n") + 11 if b"end_header" in blob else blob.find(b"DATA")
     split = blob.find(b"\n", split) + 1 if blob.startswith(b"#") or b"DATA" in blob[:split + 5] \
@@ -234,7 +235,12 @@ def mutated_blob(draw, blobs: list[bytes]) -> bytes:
     lines = [ln.split(" ") for ln in head]
     for _ in range(draw(st.integers(0, 4))):
         i = draw(st.integers(0, len(lines) - 1))
-        if lines[i]:
+        edit = draw(st.sampled_from(["replace", "replace", "drop_token", "drop_line"]))
+        if edit == "drop_line" and len(lines) > 1:  # a header keyword missing (POINTS, ...)
+            del lines[i]
+        elif edit == "drop_token" and len(lines[i]) > 1:  # a keyword without its value(s)
+            del lines[i][draw(st.integers(1, len(lines[i]) - 1))]
+        elif lines[i]:
             j = draw(st.integers(0, len(lines[i]) - 1))
             lines[i][j] = draw(TOKENS | st.sampled_from(
                 ["vertex", "face", "property", "list", "uchar", "double", "float", "x", "y", "z",
