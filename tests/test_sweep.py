@@ -27,7 +27,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from tests.conftest import car_label, make_sequence
+from tests.helpers import base, car_label, make_sequence, one_line
 
 try:  # the layout of issue 18 installs the CLI as kittishape.cli
     from kittishape.cli.main import cli as CLI
@@ -47,16 +47,6 @@ NO_TRACEBACK = re.compile(r"Traceback|Error:|Exception", re.IGNORECASE)
 def run(*args, env: dict | None = None):
     """The CLI in this process (click's runner)."""
     return CliRunner().invoke(CLI, [str(a) for a in args], env=env)
-
-
-def one_line(res, code: int) -> str:
-    """The run exited with ``code`` and said why in one line on stderr, no traceback."""
-    assert res.exit_code == code, (res.exit_code, res.output, res.exception)
-    assert res.exception is None or isinstance(res.exception, SystemExit), res.exception
-    assert "Traceback" not in res.output
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1, res.stderr
-    return lines[0]
 
 
 def spawn_args(*args) -> list[str]:
@@ -87,17 +77,12 @@ def spawn(*args, env: dict | None = None, timeout: float = 120, limit_gib: float
 
 
 def proc_line(p: subprocess.CompletedProcess, code: int) -> str:
-    """:func:`one_line` for a subprocess."""
+    """``one_line`` (tests.helpers) for a subprocess."""
     assert p.returncode == code, (p.returncode, p.stdout, p.stderr)
     assert "Traceback" not in p.stderr, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1, p.stderr
     return lines[0]
-
-
-def base(root: Path, out: Path, *extra) -> list:
-    return ["complete", "--seq", 3, "--root", root, "--tracks", "gt", "--method", "raw",
-            "--out", out, "-q", *extra]
 
 
 def tree(folder: Path, skip: tuple[str, ...] = ("run.json",)) -> dict[str, bytes]:

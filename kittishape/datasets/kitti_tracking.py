@@ -109,6 +109,12 @@ class KittiTrackingSequence:
             return read_label_02(self.label_path)
         return read_tracks(Path(tracks), self.seq)
 
+    def tracks_source(self, tracks: str | Path | None) -> Path:
+        """Where :meth:`tracks` reads them: the label file, the default folder or the path."""
+        if tracks is None:
+            return self.default_tracks
+        return self.label_path if str(tracks) == "gt" else Path(tracks)
+
     def ego_poses(self) -> np.ndarray | None:
         """(F, 4, 4) velodyne poses in the first frame's velodyne frame, if oxts is present."""
         if not self.oxts_path.is_file():

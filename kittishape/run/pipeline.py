@@ -34,7 +34,7 @@ from kittishape.run.results import ResultsFolder, RunSummary
 from kittishape.run.scoring import TrackletScores
 from kittishape.run.tables import write_tables
 from kittishape.tracking.frames import NormalisedFrame, crop_boxes, normalise_crop
-from kittishape.tracking.tracklets import Tracklet, build_tracklets
+from kittishape.tracking.tracklets import Tracklet, build_tracklets, repeated_rows
 
 FIGURE_THREADS = 2  # threads computing a stream's figures (by tracklet), with overlap
 FIGURE_BACKLOG = 512  # figure tasks that may wait before the stream waits for them
@@ -94,6 +94,7 @@ class CompletionPipeline:
         self.bars = True  # False: no progress bar even on a terminal (a Dask worker)
         self.overlap = self.OVERLAP  # False: read, complete and write here, one by one
         self.skipped = 0  # finished tracklets that prepare() found
+        self.repeated_rows = 0  # track rows overruled by a later row of their (frame, id)
         self.timings: dict[str, float] = defaultdict(float)
 
     def note(self, msg: str) -> None:
@@ -109,9 +110,8 @@ class CompletionPipeline:
         from kittishape.run.lock import RunLock
 
         with RunLock(Path(self.cfg.out)) if self._lock else nullcontext() as lock:
-            if lock is not None and lock.stale_owner:
-                self.note(f"took over the stale lock of a dead run (pid "
-                          f"{lock.stale_owner.get('pid')})")
+            if lock is not None and lock.stale_note():
+                self.note(lock.stale_note())
             pending = self.prepare()
             try:
                 stats = self.stream(pending)
@@ -139,6 +139,10 @@ class CompletionPipeline:
             if len(t.rows) == 1:
                 self.note(f"{self.seq.name}: tracklet {t.key} has one frame (no consistency "
                           "pair)")
+        if self.repeated_rows:  # once per run: a worker that rebuilds the tracklets is silent
+            self.warn(f"{self.seq.name}: {self.repeated_rows} duplicate (frame, track id) "
+                      f"row(s) in the tracks ({self.seq.tracks_source(self.cfg.tracks)}): the "
+                      "last row of each pair is used")
         self.skipped = done
         return pending
 
@@ -276,6 +280,7 @@ class CompletionPipeline:
         rows = self.seq.tracks(cfg.tracks)
         min_score = cfg.min_score_for_tracks()
         tls = build_tracklets(rows, cfg.classes, min_score, cfg.max_gap, cfg.frames)
+        self.repeated_rows = repeated_rows(rows, cfg.classes, cfg.frames)
         if not tls:
             raise NoTracksError(
                 f"sequence {self.seq.name}: no {'/'.join(cfg.classes)} tracks"
