@@ -6,10 +6,12 @@ import sys
 from pathlib import Path
 
 import click
+from kittishape.cli.options import Finite
 
 from kittishape import settings
 from kittishape.errors import UserError
 from kittishape.methods import METHODS
+from kittishape.run.limits import max_batch_size, max_points
 
 
 class MethodChoice(click.Choice):
@@ -60,22 +62,25 @@ def _frames(_ctx, _param, value: str | None) -> tuple[int, int] | None:
 @click.option("--weights", type=click.Path(path_type=Path), default=None,
               help="Network weights (.safetensors) [default: $KITTISHAPE_WEIGHTS, else the "
                    "shipped weights].")
-@click.option("--batch-size", type=click.IntRange(1), default=2, show_default=True,
+@click.option("--batch-size", type=click.IntRange(1, max_batch_size()), default=2,
+              show_default=True,
               help="Frames of concurrent tracklets completed per forward pass (batches run side "
-                   "by side on the cores, one torch thread each).")
-@click.option("--min-score", type=float, default=None,
+                   "by side on the cores, one torch thread each; at most what this machine's "
+                   "memory holds, ~12 MiB a row per core).")
+@click.option("--min-score", type=Finite(), default=None,
               help="Keep tracks whose mean score reaches this [default: 3.24 for tracker "
                    "output, AB3DMOT's Car threshold; none for gt].")
 @click.option("--frames", callback=_frames, default=None, metavar="A:B",
               help="Only frames A..B-1.")
 @click.option("--class", "classes", multiple=True, default=("Car",), show_default=True,
               help="Object type(s) to complete.")
-@click.option("--points", "n_points", type=click.IntRange(16), default=None,
-              help="Input points per frame (crops are resampled to this) [default: the "
-                   "network's input size for temporal, else 2048].")
-@click.option("--margin", type=click.FloatRange(0), default=0.1, show_default=True,
+@click.option("--points", "n_points", type=click.IntRange(16, max_points()), default=None,
+              help="Input points per frame (crops are resampled to this; at most what this "
+                   "machine's memory holds) [default: the network's input size for temporal, "
+                   "else 2048].")
+@click.option("--margin", type=Finite(0), default=0.1, show_default=True,
               help="Box enlargement per side for cropping, metres.")
-@click.option("--ground", type=click.FloatRange(0), default=0.1, show_default=True,
+@click.option("--ground", type=Finite(0), default=0.1, show_default=True,
               help="Drop crop points less than this above the box bottom, metres (0 keeps).")
 @click.option("--min-points", type=click.IntRange(1), default=5, show_default=True,
               help="Frames with fewer crop points are recorded, not completed.")
@@ -92,9 +97,11 @@ def _frames(_ctx, _param, value: str | None) -> tuple[int, int] | None:
               "completion (yaw only for upright cars; docs/design.md).")
 @click.option("--workers", type=click.IntRange(1), default=1, show_default=True,
               help="Run sequences in parallel on a Dask LocalCluster of this many processes "
-                   "(1: serial, no Dask).")
+                   "(1: serial, no Dask); at most one per core and as many as the memory holds "
+                   "(a line says so).")
 @click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
-              help="Send the work to an existing Dask cluster instead (docs/batch.md).")
+              help="Send the work to an existing Dask cluster instead (docs/batch.md); one "
+                   "that does not answer as Dask within 5 s is a usage error.")
 @click.option("--group-frames", type=click.IntRange(0), default=4000, show_default=True,
               help="Cut a long sequence into units of work of about this many tracked boxes "
                    "(0: one unit per sequence).")
@@ -148,6 +155,8 @@ def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, mi
     opts = BatchOptions(workers=workers, scheduler=scheduler, strict=strict, overwrite=overwrite,
                         quiet=quiet, group_frames=group_frames)
     result = run_batch(cfg, seqs, opts, points=n_points)
+    if result.summary_problem():
+        click.echo(f"kittishape: error: {result.summary_problem()}", err=True)
     done = [o for o in result.outcomes if o.summary is not None]
     if not quiet:
         from kittishape.run.tables import format_summary_table, read_scores, scores_text
@@ -166,7 +175,7 @@ def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, mi
         click.echo(f"{written} of {len(seqs)} sequence(s) written, {len(result.failed)} "
                    f"failed; {completed} frame(s) of {tracklets} tracklet(s) completed -> {out} "
                    "(summary.csv)")
-    if result.failed:
+    if not result.ok:
         sys.exit(1)
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
+from kittishape.cli.options import Finite
 
 from kittishape.errors import UserError
 from kittishape.methods import METHODS, VARIANTS
@@ -49,7 +50,7 @@ def _csv_choice(allowed, variants: tuple[str, ...] = ()):
               show_default=True, help="Run folder: checkpoints, loss.csv, stageK.safetensors.")
 @click.option("--steps", type=click.IntRange(1), required=True)
 @click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True)
-@click.option("--lr", type=float, default=1e-3, show_default=True)
+@click.option("--lr", type=Finite(), default=1e-3, show_default=True)
 @click.option("--preset", type=click.Choice(sorted(PRESETS)), default="cpu512",
               show_default=True, help="Network config (stage 1 only; later stages inherit).")
 @click.option("--kind", type=click.Choice(["mix", "lidar", "depth"]), default="mix",
@@ -68,7 +69,7 @@ def _csv_choice(allowed, variants: tuple[str, ...] = ()):
 @click.option("--until", type=click.IntRange(1), default=None,
               help="Stop after this step (checkpointed; rerun to go on). The learning-rate "
               "schedule still spans --steps.")
-@click.option("--rot-weight", type=click.FloatRange(0), default=1.0, show_default=True,
+@click.option("--rot-weight", type=Finite(0), default=1.0, show_default=True,
               help="Weight of the direct rotation loss ||R - R*||_F^2 on the alignment T-Nets "
               "(stages 1 and 3; 0: the EMD on aligned points alone, as the paper).")
 @click.option("--box-slack", default="0,0,0", show_default=True, metavar="L,W,H",

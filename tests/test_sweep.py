@@ -426,7 +426,7 @@ def test_case14_damaged_config_json(tiny_root, finished, damage):
     assert res.exit_code == 0, (res.output, res.exception)
     assert png.is_file() and "config.json" in res.stderr and "Traceback" not in res.output
     if damage == "deep":
-        res = run("consistency", finished, "--no-save")
+        res = run("consistency", finished / "0003", "--no-save")
         assert res.exit_code == 0 and "0003" in res.stdout, (res.output, res.exception)
     line = one_line(run(*base(tiny_root, finished)), 2)
     assert "config.json" in line and "--overwrite" in line

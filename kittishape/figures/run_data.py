@@ -3,7 +3,6 @@ PLYs, and the scan and boxes of the dataset recorded in ``config.json``."""
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -16,8 +15,9 @@ from kittishape.errors import UserError
 from kittishape.formats.kitti import TrackRow
 from kittishape.formats.ply import read_ply
 from kittishape.geometry.boxes import object_to_velo
-from kittishape.metrics.consistency import consistency_table
-from kittishape.metrics.fidelity import alignment_of, fidelity_table, obs_name, read_frames
+from kittishape.metrics.consistency import consistency_table, read_frames
+from kittishape.metrics.fidelity import alignment_of, fidelity_table, obs_name
+from kittishape.run.results import read_run_config
 
 
 @dataclass
@@ -32,15 +32,22 @@ class RunData:
         self.seq_dir = Path(self.seq_dir)
         if not self.seq_dir.is_dir():
             raise UserError(f"results folder not found: {self.seq_dir}")
-        self.frames = read_frames(self.seq_dir)
+        self.frames = read_frames(self.seq_dir)  # checked: whole rows, none twice
         self.frames["tracklet"] = self.frames["tracklet"].astype(str)
         if not self.label:
             self.label = self.method
 
     @cached_property
     def config(self) -> dict:
+        """``config.json`` (checked); {} where it is missing, or damaged (with a note)."""
         p = self.seq_dir / "config.json"
-        return json.loads(p.read_text()) if p.is_file() else {}
+        if not p.is_file():
+            return {}
+        try:
+            return read_run_config(p)
+        except UserError as e:
+            self.notes.append(f"{e}: its dataset is not known, bird's-eye views left empty")
+            return {}
 
     @property
     def identity(self) -> dict:
@@ -77,7 +84,9 @@ class RunData:
 
         ident = self.identity
         if "root" not in ident:
-            self.notes.append(f"{self.seq_dir}: no config.json: bird's-eye views left empty")
+            if not self.notes:  # a damaged config.json has said so
+                self.notes.append(f"{self.seq_dir}: no config.json: bird's-eye views left "
+                                  "empty")
             return None
         try:
             return KittiTrackingSequence(Path(ident["root"]), ident.get("split", "training"),

@@ -132,15 +132,16 @@ FRAME_NEEDS = ("track_id", "tracklet", "frame", "status", "ply")
 
 
 def read_frames(seq_dir: Path) -> pd.DataFrame:
-    """``SSSS/frames.csv``, checked: readable, the needed columns, whole rows, and as many rows
-    as the tracklets' ``track.json`` files hold (a truncated table is an error, not 0 pairs)."""
+    """``SSSS/frames.csv``, checked: readable, the needed columns, whole rows, no (tracklet,
+    frame) twice, and as many rows as the tracklets' ``track.json`` files hold (a truncated
+    table is an error, not 0 pairs)."""
     import pandas as pd
 
     p = Path(seq_dir) / "frames.csv"
     if not p.is_file():
         raise UserError(f"{seq_dir}: no frames.csv (not a finished kittishape run)")
     try:
-        frames = pd.read_csv(p, dtype={"tracklet": str, "status": str, "ply": str})
+        frames = pd.read_csv(p, dtype={"tracklet": str, "status": str, "ply": str, "ply_velo": str})
     except (ValueError, OSError, UnicodeDecodeError, pd.errors.ParserError) as e:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise UserError(f"{p}: unreadable ({msg})") from None
@@ -158,6 +159,10 @@ def read_frames(seq_dir: Path) -> pd.DataFrame:
     if frames.status.isna().any() or frames.tracklet.isna().any() or frames.ply[ok].isna().any():
         raise UserError(f"{p}: damaged or truncated rows: rerun kittishape complete to "
                         "rebuild it")
+    twice = int(frames.duplicated(["tracklet", "frame"]).sum())
+    if twice:
+        raise UserError(f"{p}: {twice} row(s) repeat a (tracklet, frame) of another: rerun "
+                        "kittishape complete to rebuild it")
     expect = _records_on_disk(Path(seq_dir))
     if expect is not None and expect != len(frames):
         raise UserError(f"{p} lists {len(frames)} rows but the tracklets' track.json files "

@@ -32,15 +32,24 @@ from pathlib import Path
 
 from kittishape.datasets.kitti_tracking import check_root
 from kittishape.errors import NoTracksError, UserError
+from kittishape.formats.atomic import remove_stale_temps
 from kittishape.formats.kitti import velodyne_dir
 from kittishape.methods import CompletionMethod
 from kittishape.progress import Say, print_message
 from kittishape.run.config import PipelineConfig, load_method, resolve_weights
+from kittishape.run.limits import cap_workers
 from kittishape.run.pipeline import StreamStats
 from kittishape.run.results import RunSummary
+from kittishape.run.scheduler import (
+    CONNECT_TIMEOUT_S,
+    check_scheduler,
+    parse_scheduler,
+    quiet_shutdown,
+)
 from kittishape.run.sequence import (
     FolderError,
     SequencePlan,
+    check_sequence,
     plan_sequence,
     stream_tracklets,
 )
@@ -156,9 +165,25 @@ class BatchResult:
     engine: str
     method_loads: dict[int, int] = field(default_factory=dict)  # per process id (Dask)
 
+    summary_error: str | None = None  # summary.csv could not be written
+
     @property
     def failed(self) -> list[SeqOutcome]:
         return [o for o in self.outcomes if o.status == "failed"]
+
+    @property
+    def ok(self) -> bool:
+        """Every sequence done and the summary written (the exit status 0)."""
+        return not self.failed and self.summary_error is None
+
+    def summary_problem(self) -> str | None:
+        """The summary's write error, unless a failed sequence's line already gave its cause
+        (a full disk fails the sequence, then its summary: one line says it)."""
+        err = self.summary_error
+        if err is None:
+            return None
+        cause = err[err.rfind("("):] if err.endswith(")") else err
+        return None if any(o.error.endswith(cause) for o in self.failed) else err
 
 
 def group_tracklets(tracklets: list[Tracklet], group_frames: int) -> list[list[str]]:
@@ -255,6 +280,13 @@ def run_batch(base: PipelineConfig, seqs: list[int], opts: BatchOptions,
     if opts.scheduler and opts.workers > 1:
         raise UserError("give --workers (a local cluster) or --scheduler (an existing one), "
                         "not both")
+    if opts.scheduler:
+        parse_scheduler(opts.scheduler)  # a bad address: a usage error before any work
+    if opts.workers > 1:  # one worker process per core, as many as the memory holds
+        n, line = cap_workers(opts.workers, base.batch_size)
+        if line:
+            say("warning", line)
+        opts = replace(opts, workers=n)
     weights, sha = resolve_weights(base)
     if weights is not None:
         base = replace(base, weights=str(weights))
@@ -264,9 +296,12 @@ def run_batch(base: PipelineConfig, seqs: list[int], opts: BatchOptions,
         # need none)
         _import_in_background("pandas")
     base = replace(base, crop=replace(base.crop, n_points=points or method.input_points or 2048))
+    if opts.scheduler:  # nothing answers, or not Dask: refused before anything is written
+        check_scheduler(opts.scheduler)
     with RunLock(out) as lock:
         if lock.stale_note() and not opts.quiet:
             say("note", lock.stale_note())
+        remove_stale_temps(out, recursive=False, name="summary.csv")  # a killed run's
         outcomes: dict[int, SeqOutcome] = {}
         plans = _plan(base, seqs, opts, method, say, outcomes)
         if not plans and outcomes and all(o.status == "no_tracks" for o in outcomes.values()):
@@ -282,7 +317,10 @@ def run_batch(base: PipelineConfig, seqs: list[int], opts: BatchOptions,
             _execute_serial(plans, opts, sha, say, outcomes)
         result = BatchResult(out, [outcomes[s] for s in seqs], time.perf_counter() - t0, engine,
                              loads)
-        write_summary(result)
+        try:
+            write_summary(result)
+        except UserError as e:  # a full disk: the sequences' own outcomes stand
+            result.summary_error = str(e)
     return result
 
 
@@ -303,23 +341,27 @@ def _import_in_background(*modules: str) -> None:
 
 def _plan(base: PipelineConfig, seqs: list[int], opts: BatchOptions, method: CompletionMethod,
           say: Say, outcomes: dict[int, SeqOutcome]) -> list[_Plan]:
-    plans = []
+    """Every sequence's data read and results folder checked, then (only if every folder may
+    take the run: a refused run writes nothing) the folders set up and the units cut."""
+    checked = []
     for s in seqs:
         cfg = replace(base, seq=s)
         try:  # the sequence's own data: calib, tracks (a failure here fails this sequence);
             # its output folder (settings guard, --overwrite): a problem there stops the run
-            sp = plan_sequence(cfg, method, opts.quiet, opts.overwrite, opts.strict, say)
+            checked.append((cfg, check_sequence(cfg, method, opts.quiet, opts.overwrite,
+                                                opts.strict, say)))
         except FolderError:
             raise
         except NoTracksError as e:
             outcomes[s] = SeqOutcome(s, "no_tracks", str(e))
             if not opts.quiet:
                 say("note", f"{e}: nothing to complete")
-            continue
         except UserError as e:
             outcomes[s] = SeqOutcome(s, "failed", str(e))
             say("error", f"sequence {s:04d} failed: {e}")
-            continue
+    plans = []
+    for cfg, p in checked:
+        sp = plan_sequence(cfg, method, opts.quiet, opts.overwrite, opts.strict, say, p)
         groups, frames = [], []
         rows = {t.key: len(t.rows) for t in sp.tracklets}
         for g in group_tracklets(sp.tracklets, opts.group_frames):
@@ -388,9 +430,10 @@ def _execute_dask(plans: list[_Plan], opts: BatchOptions, sha: str | None, say: 
             address = cluster.scheduler_address
             engine = f"dask LocalCluster, {opts.workers} workers"
         try:  # one path from here on: a client of the scheduler at that address
-            client = Client(address)  # waits up to distributed.comm.timeouts.connect
+            client = Client(address, timeout=CONNECT_TIMEOUT_S)
         except (OSError, TimeoutError, ValueError, TypeError) as e:
-            raise UserError(f"cannot reach the Dask scheduler at {address} ({e})") from None
+            raise UserError(f"cannot reach the Dask scheduler at {address} within "
+                            f"{CONNECT_TIMEOUT_S:g} s ({e})") from None
         owner: dict[str, tuple[_Plan, str, int]] = {}
         futures = []
         for plan in plans:
@@ -433,7 +476,11 @@ def _execute_dask(plans: list[_Plan], opts: BatchOptions, sha: str | None, say: 
                     pending.add(ff)
         return engine
     finally:
-        if client is not None:
-            client.close()
-        if cluster is not None:
-            cluster.close()
+        # our cluster's workers heartbeat until they are closed, and a heartbeat that meets the
+        # closing scheduler logs a CommClosedError traceback: nothing is wrong by then
+        with quiet_shutdown(client if cluster is not None else None):
+            if client is not None:
+                client.close()
+            if cluster is not None:
+                cluster.close()
+

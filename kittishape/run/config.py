@@ -8,7 +8,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from kittishape.datasets.kitti_tracking import KittiTrackingSequence
 from kittishape.errors import UserError
+from kittishape.formats.kitti import TrackRow
 from kittishape.methods import CompletionMethod, capabilities, make_method, method_class
 from kittishape.methods import with_capability as _with
 from kittishape.tracking.frames import CropConfig
@@ -47,6 +51,8 @@ class PipelineConfig:
         ``precision`` and ``batch_size`` count for a network only (batches run at a fixed
         row count, so outputs are bit-exact for a given batch size whatever the batch-mates;
         another batch size moves them by ~1e-7), ``pose_refine`` for a method that has it.
+        ``root`` and ``tracks`` are resolved (absolute, links followed); the pipeline adds
+        ``data``, what identifies the data there (:func:`data_identity`).
         """
         caps = capabilities(self.method)
         d = asdict(self)
@@ -58,6 +64,10 @@ class PipelineConfig:
         d["pose_refine"] = self.pose_refine if caps.pose_refine else None
         d["frames"] = list(d["frames"]) if d["frames"] else None
         d["classes"] = list(d["classes"])
+        # where the data is, resolved: the same relative paths typed elsewhere are other data
+        d["root"] = str(Path(self.root).resolve())
+        if self.tracks is not None and str(self.tracks) != "gt":
+            d["tracks"] = str(Path(self.tracks).resolve())
         return d
 
     def min_score_for_tracks(self) -> float | None:
@@ -108,3 +118,24 @@ def resolved(cfg: PipelineConfig) -> dict[str, Any]:
     return {"weights": str(weights) if weights else None, "weights_sha256": sha,
             "precision": cfg.precision if capabilities(cfg.method).network else None,
             "n_points": cfg.crop.n_points}
+
+
+def rows_digest(rows: list[TrackRow]) -> str:
+    """SHA-256 of track rows as read (every value, exactly)."""
+    return hashlib.sha256("\n".join(map(repr, rows)).encode()).hexdigest()
+
+
+def data_identity(seq: KittiTrackingSequence, tracks_sha256: str) -> dict[str, str | None]:
+    """What identifies a sequence's data in a run's identity: digests of the calib's matrices,
+    of the track rows read (:func:`rows_digest`), of the scans' names and sizes (their bytes
+    would cost a run's worth of reading) and of the oxts file, where there is one."""
+    c = seq.calib
+    mats = [c.P2, c.R_rect, c.Tr_velo_cam] + ([c.Tr_imu_velo] if c.Tr_imu_velo is not None
+                                                else [])
+    scans = hashlib.sha256()
+    for f in seq.scan_frames:
+        scans.update(f"{f} {seq.scan_path(f).stat().st_size}\n".encode())
+    return {"calib": hashlib.sha256(b"".join(np.ascontiguousarray(m, "<f8").tobytes()
+                                             for m in mats)).hexdigest(),
+            "tracks": tracks_sha256, "scans": scans.hexdigest(),
+            "oxts": file_sha256(seq.oxts_path) if seq.oxts_path.is_file() else None}

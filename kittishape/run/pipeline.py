@@ -25,15 +25,22 @@ import numpy as np
 from kittishape import progress
 from kittishape.datasets.kitti_tracking import KittiTrackingSequence
 from kittishape.errors import BadScanError, NoTracksError, UserError
-from kittishape.formats.kitti import TrackRow
 from kittishape.methods import Completion, CompletionMethod
 from kittishape.progress import Say, print_message
-from kittishape.run.config import PipelineConfig, load_method, resolve_weights, resolved
+from kittishape.run.batches import Entry, batches, frame_entries
+from kittishape.run.config import (
+    PipelineConfig,
+    data_identity,
+    load_method,
+    resolve_weights,
+    resolved,
+    rows_digest,
+)
 from kittishape.run.records import record, write_output
 from kittishape.run.results import ResultsFolder, RunSummary
 from kittishape.run.scoring import TrackletScores
 from kittishape.run.tables import write_tables
-from kittishape.tracking.frames import NormalisedFrame, crop_boxes, normalise_crop
+from kittishape.tracking.frames import NormalisedFrame, crop_boxes, degenerate, normalise_crop
 from kittishape.tracking.tracklets import Tracklet, build_tracklets, repeated_rows
 
 FIGURE_THREADS = 2  # threads computing a stream's figures (by tracklet), with overlap
@@ -95,6 +102,8 @@ class CompletionPipeline:
         self.overlap = self.OVERLAP  # False: read, complete and write here, one by one
         self.skipped = 0  # finished tracklets that prepare() found
         self.repeated_rows = 0  # track rows overruled by a later row of their (frame, id)
+        self._tracks_sha256: str | None = None  # of the rows read (the data's identity)
+        self._state: str | None = None  # what check() said of the results folder
         self.timings: dict[str, float] = defaultdict(float)
 
     def note(self, msg: str) -> None:
@@ -120,17 +129,34 @@ class CompletionPipeline:
                 raise
             return self.finish(stats)
 
-    def prepare(self) -> list[Tracklet]:
-        """Read the tracks, build the method, check and set up the output folder; returns the
-        tracklets not finished yet."""
-        tracklets = self.tracklets
+    def check(self) -> str:
+        """Read the tracks, build the method and check the output folder, writing nothing
+        (:meth:`ResultsFolder.check`: what :meth:`prepare` will do there)."""
+        _ = self.tracklets
         method = self.method  # fail on bad weights before touching the output folder
         want = method.input_points
         if want is not None and want != self.cfg.crop.n_points:
             raise UserError(f"--points {self.cfg.crop.n_points} does not match the network's "
                             f"{want} input points (leave --points out to use the network's)")
-        self.folder.prepare(self.cfg.identity(resolve_weights(self.cfg)[1]), resolved(self.cfg),
-                            method.config(), self.cfg.batch_size, self.overwrite)
+        self._state = self.folder.check(self.identity(), self.overwrite)
+        return self._state
+
+    def identity(self) -> dict:
+        """The run's identity: the settings' (:meth:`PipelineConfig.identity`) and the data's
+        (:func:`~kittishape.run.config.data_identity`)."""
+        if self._tracks_sha256 is None:
+            self._tracks_sha256 = rows_digest(self.seq.tracks(self.cfg.tracks))
+        d = self.cfg.identity(resolve_weights(self.cfg)[1])
+        d["data"] = data_identity(self.seq, self._tracks_sha256)
+        return d
+
+    def prepare(self) -> list[Tracklet]:
+        """:meth:`check` (unless done), then set up the output folder; returns the tracklets
+        not finished yet."""
+        state = self._state or self.check()
+        tracklets = self.tracklets
+        self.folder.prepare(self.identity(), resolved(self.cfg), self.method.config(),
+                            self.cfg.batch_size, self.overwrite, state)
         pending = [t for t in tracklets if not self.folder.finished(t, self.warn)]
         done = len(tracklets) - len(pending)
         if done:
@@ -281,6 +307,7 @@ class CompletionPipeline:
         min_score = cfg.min_score_for_tracks()
         tls = build_tracklets(rows, cfg.classes, min_score, cfg.max_gap, cfg.frames)
         self.repeated_rows = repeated_rows(rows, cfg.classes, cfg.frames)
+        self._tracks_sha256 = rows_digest(rows)
         if not tls:
             raise NoTracksError(
                 f"sequence {self.seq.name}: no {'/'.join(cfg.classes)} tracks"
@@ -298,14 +325,14 @@ class CompletionPipeline:
     # ---------------------------------------------------------------------------- the stream
     def _index_frames(self, tracklets: list[Tracklet]):
         have_scan = set(self.seq.scan_frames)
-        by_frame: dict[int, list[tuple[Tracklet, TrackRow]]] = defaultdict(list)
+        # a network's batches as the whole sequence's (kittishape.run.batches)
+        by_frame = frame_entries(tracklets, self.tracklets, have_scan,
+                                 self.method.capabilities.network)
         records: dict[str, list[dict]] = {t.key: [] for t in tracklets}
         missing: set[int] = set()
         for t in tracklets:
             for r in t.rows:
-                if r.frame in have_scan:
-                    by_frame[r.frame].append((t, r))
-                else:
+                if r.frame not in have_scan:
                     missing.add(r.frame)
                     records[t.key].append(record(t, r, "no_scan", 0))
         if missing:
@@ -331,12 +358,14 @@ class CompletionPipeline:
             yield frame, got
             frame = nxt
 
-    def _read_crop(self, frame: int, items: list[tuple[Tracklet, TrackRow]], records: dict,
-                   write: bool = True) -> tuple[list[tuple[Tracklet, NormalisedFrame]], int]:
-        """Read one frame's scan and crop its boxes; returns the crops to complete and 1 for
-        a bad scan (0 otherwise). Boxes that are not completed get their record here, unless
-        ``write=False`` (an offline method's earlier passes: the states only)."""
+    def _read_crop(self, frame: int, items: list[Entry], records: dict, write: bool = True
+                   ) -> tuple[list[tuple[Tracklet, NormalisedFrame, bool]], int]:
+        """Read one frame's scan and crop its boxes; returns the crops to complete (with
+        whether this stream holds their tracklet: :mod:`kittishape.run.batches`) and 1 for a
+        bad scan (0 otherwise). Held boxes that are not completed get their record here,
+        unless ``write=False`` (an offline method's earlier passes: the states only)."""
         cfg = self.cfg
+        held = [(tl, row) for tl, row, mine in items if mine]
         t = time.perf_counter()
         try:
             scan = self.seq.scan(frame)  # (N, 4): the crops read x, y, z
@@ -346,44 +375,51 @@ class CompletionPipeline:
             if self.strict:
                 raise UserError(f"{e} (--strict)") from None
             self.warn(f"{self.seq.name} frame {frame}: bad scan, {e.reason}; recorded as "
-                      f"bad_scan for {len(items)} track(s)")
-            for tl, row in items:
+                      f"bad_scan for {len(held)} track(s)")
+            for tl, row in held:
                 records[tl.key].append(record(tl, row, "bad_scan", 0, e.reason))
             return [], 1
         self.timings["read_s"] += time.perf_counter() - t
         t = time.perf_counter()
-        ready: list[tuple[Tracklet, NormalisedFrame]] = []
-        crops = crop_boxes(scan, [row for _, row in items], self.seq.calib, cfg.crop)
-        for (tl, row), crop in zip(items, crops):
+        ready: list[tuple[Tracklet, NormalisedFrame, bool]] = []
+        boxes = []
+        for tl, row, mine in items:  # a box too small to normalise is a status, not a crop
+            why = degenerate(row)
+            if why is None:
+                boxes.append((tl, row, mine))
+            elif write and mine:
+                records[tl.key].append(record(tl, row, "bad_box", 0, why))
+        crops = crop_boxes(scan, [row for _, row, _ in boxes], self.seq.calib, cfg.crop)
+        for (tl, row, mine), crop in zip(boxes, crops):
             rng = np.random.default_rng(_seed_of(cfg.seed, self.seq.seq, tl.key, frame))
             nf = normalise_crop(crop, row, cfg.crop, tl.key, rng)
             if len(nf.points):
-                ready.append((tl, nf))
-            elif write:
+                ready.append((tl, nf, mine))
+            elif write and mine:
                 records[tl.key].append(record(tl, row, "too_few_points", nf.n_observed))
         self.timings["crop_s"] += time.perf_counter() - t
         return ready, 0
 
-    def _complete(self, ready: list[tuple[Tracklet, NormalisedFrame]], states: dict,
+    def _complete(self, ready: list[tuple[Tracklet, NormalisedFrame, bool]], states: dict,
                   steppers=None) -> list[tuple[Tracklet, NormalisedFrame, Completion]]:
-        """Run the method on one frame's crops, in batches of ``batch_size``.
+        """Run the method on one frame's crops, in batches of ``batch_size`` (the rows of
+        tracklets this stream does not hold take fresh states; their outputs are dropped).
 
         ``steppers``: a pool of single-threaded workers (see :meth:`stream`): the batches run
         there, side by side, a one-batch frame's too (one torch thread beat two at the small
         batches, where the pool's wake-ups cost more than the second core gives)."""
-        chunks = [ready[i : i + self.cfg.batch_size]
-                  for i in range(0, len(ready), self.cfg.batch_size)]
+        chunks = batches(ready, self.cfg.batch_size)
+        rows = [([states[tl.key] if mine else self.method.new_state(0) for tl, _, mine in c],
+                 [nf for _, nf, _ in c]) for c in chunks]
         t = time.perf_counter()
         if steppers is not None:
-            jobs = [steppers.submit(_step_one_thread, self.method,
-                                    [states[tl.key] for tl, _ in c], [nf for _, nf in c])
-                    for c in chunks]
+            jobs = [steppers.submit(_step_one_thread, self.method, st, nfs) for st, nfs in rows]
             comps = [j.result() for j in jobs]
         else:
-            comps = [self.method.step([states[tl.key] for tl, _ in c], [nf for _, nf in c])
-                     for c in chunks]
+            comps = [self.method.step(st, nfs) for st, nfs in rows]
         self.timings["method_s"] += time.perf_counter() - t
-        return [(tl, nf, comp) for c, cs in zip(chunks, comps) for (tl, nf), comp in zip(c, cs)]
+        return [(tl, nf, comp) for c, cs in zip(chunks, comps)
+                for (tl, nf, mine), comp in zip(c, cs) if mine]
 
     def _write_frame(self, done: list[tuple[Tracklet, NormalisedFrame, Completion]],
                      records: dict, ego: np.ndarray | None, scores: dict[str, TrackletScores],

@@ -2,8 +2,9 @@
 
 Statuses: ``ok`` (completed), ``too_few_points`` (crop below ``--min-points``), ``no_scan`` (no
 scan file for a tracked frame), ``bad_scan`` (the scan is unreadable or corrupt; ``reason``
-says why). The alignment columns: ``align_r*`` is the rotation vector [rad], ``align_t*`` the
-translation [normalised units], canonical = R · tracker_normalised + t.
+says why), ``bad_box`` (a box too small to normalise, ``reason``: its diagonal). The alignment
+columns: ``align_r*`` is the rotation vector [rad], ``align_t*`` the translation [normalised
+units], canonical = R · tracker_normalised + t.
 
 PLYs per completed frame, in ``TTTT/``: ``FFFFFF.ply`` (normalised canonical object frame),
 ``FFFFFF_velo.ply`` (velodyne frame, refined pose), ``FFFFFF_obs.ply`` (the observed crop's
@@ -29,7 +30,7 @@ FRAME_COLUMNS = [
     "y", "z", "ry", "ref_x", "ref_y", "ref_z", "ref_ry", "align_rx", "align_ry", "align_rz",
     "align_tx", "align_ty", "align_tz", "cd_gt_x1e4", "ply", "ply_velo", "reason",
 ]
-STATUSES = ("ok", "too_few_points", "no_scan", "bad_scan")
+STATUSES = ("ok", "too_few_points", "no_scan", "bad_scan", "bad_box")
 
 
 def record(tl: Tracklet, r: TrackRow, status: str, n: int, reason: str = "") -> dict:

@@ -1,9 +1,11 @@
 """The results folder contract (``OUT/SSSS/``): what may be written where, and when a folder
 holds a run that this one may resume.
 
-- ``config.json`` is written first: the run's identity (:meth:`PipelineConfig.identity`), what
-  it resolved to and the method's own config. A rerun must have the same identity, or it is
-  refused (``--overwrite`` starts again); a folder that is not a kittishape run is refused too.
+- ``config.json`` is written first: the run's identity (:meth:`PipelineConfig.identity`, with
+  the resolved paths and what identifies the data), what it resolved to and the method's own
+  config. A rerun must have the same identity, or it is refused (``--overwrite`` starts again);
+  a folder that is not a kittishape run is refused too, and left as it was. A folder is checked
+  (:meth:`ResultsFolder.check`) before anything is written into it or removed from it.
 - ``TTTT/track.json`` is written last for a tracklet and marks it finished: a rerun skips it
   unless it is damaged or its PLYs are gone (then it is removed and done again).
 - ``run.json``: counts and timings of the last run (``complete: false`` and the error if it
@@ -53,32 +55,26 @@ class ResultsFolder:
         suffix = t.key[len(str(t.track_id)):]
         return self.out_dir / f"{t.track_id:04d}{suffix}"
 
-    def prepare(self, identity: dict[str, Any], resolved: dict[str, Any],
-                method_config: dict[str, Any], batch_size: int, overwrite: bool) -> None:
-        """Check that the folder may take this run and write its ``config.json`` (see module
-        docstring); ``--overwrite`` removes what is there."""
+    def check(self, identity: dict[str, Any], overwrite: bool) -> str:
+        """Whether the folder may take this run, writing nothing: ``new`` (absent or empty),
+        ``resume`` (it holds a run of this identity), ``overwrite``; else a UserError (a
+        file, other settings, a damaged config.json, not a kittishape run)."""
         out = self.out_dir
         if out.exists() and not out.is_dir():
             raise UserError(f"{out} is a file, not a results folder: remove it or choose "
                             "another --out")
         if out.is_dir() and overwrite:
-            try:
-                shutil.rmtree(out)
-            except OSError as e:
-                raise UserError(f"cannot remove {out} for --overwrite ({e.strerror or e})"
-                                ) from None
-        elif out.is_dir():
-            remove_stale_temps(out)  # left by a killed run; we hold the folder's lock
+            return "overwrite"
         cfg_path = out / "config.json"
         ident = json.loads(json.dumps(identity))
         if cfg_path.is_file():
             try:
-                old = json.loads(read_text(cfg_path, "run config"))["identity"]
-                if not isinstance(old, dict):
-                    raise TypeError
-            except (ValueError, KeyError, TypeError):
-                raise UserError(f"{cfg_path} is unreadable (corrupt?): pass --overwrite to "
-                                "start this sequence again, or choose another --out") from None
+                old = read_run_config(cfg_path)["identity"]
+            except UserError as e:
+                raise UserError(f"{e}: pass --overwrite to start this sequence again, or "
+                                "choose another --out") from None
+            if "data" not in old:  # a run from before the data's identity was kept
+                ident.pop("data", None)
             if old != ident:
                 diff = [_setting_change(k, old.get(k), ident[k])
                         for k in sorted(ident) if old.get(k) != ident[k]]
@@ -86,11 +82,31 @@ class ResultsFolder:
                     f"{out} holds a run with other settings ({'; '.join(diff)}): "
                     "pass --overwrite or choose another --out"
                 )
-        elif out.exists() and any(out.iterdir()):
+            return "resume"
+        if out.exists() and any(out.iterdir()):
             raise UserError(f"{out} exists and is not a kittishape run: pass --overwrite")
-        atomic_write_text(cfg_path, json.dumps(
-            {"identity": ident, "resolved": resolved, "method_config": method_config,
-             "batch_size": batch_size}, indent=2, default=str))
+        return "new"
+
+    def prepare(self, identity: dict[str, Any], resolved: dict[str, Any],
+                method_config: dict[str, Any], batch_size: int, overwrite: bool,
+                state: str | None = None) -> None:
+        """Write the run's ``config.json`` into a folder that :meth:`check` passed (``state``:
+        what it said, else it is asked here); ``--overwrite`` removes what was there, a resumed
+        folder loses the temporary files that killed writers left (their exact pattern: the
+        folder is a run's, and we hold its lock)."""
+        state = state or self.check(identity, overwrite)
+        out = self.out_dir
+        if state == "overwrite":
+            try:
+                shutil.rmtree(out)
+            except OSError as e:
+                raise UserError(f"cannot remove {out} for --overwrite ({e.strerror or e})"
+                                ) from None
+        elif state == "resume":
+            remove_stale_temps(out)
+        atomic_write_text(out / "config.json", json.dumps(
+            {"identity": json.loads(json.dumps(identity)), "resolved": resolved,
+             "method_config": method_config, "batch_size": batch_size}, indent=2, default=str))
 
     def has_config(self) -> bool:
         return (self.out_dir / "config.json").is_file()
@@ -157,11 +173,49 @@ def read_track_json(p: Path) -> list[dict] | None:
 
 def _setting_change(key: str, was: Any, now: Any) -> str:
     """``key``, with both values where they are short (a batch size, a seed: what to pass to
-    resume the old run); a long one (the weights' hash, a crop config) by its name alone."""
+    resume the old run); a long one (the weights' hash, a crop config) by its name alone, and
+    the data's by what differs in it (``data.tracks``)."""
     if all(isinstance(v, (int, float, str, bool, type(None))) and len(str(v)) <= 16
            for v in (was, now)):
         return f"{key} {was} there, {now} here"
+    if isinstance(was, dict) and isinstance(now, dict) and key == "data":
+        return ", ".join(f"{key}.{k}" for k in sorted(set(was) | set(now))
+                         if was.get(k) != now.get(k))
     return key
+
+
+# identity keys and their types, where present (older runs lack some)
+_TYPES: dict[str, tuple[type, ...]] = {
+    "seq": (int,), "root": (str,), "split": (str,), "method": (str,),
+    "tracks": (str, type(None)), "weights": (str, type(None)), "seed": (int,), "data": (dict,),
+}
+
+
+def read_run_config(path: Path) -> dict[str, Any]:
+    """A results folder's ``config.json``, checked: its object, with ``identity`` a dict whose
+    known keys have their types. One reader for every command: a damaged file that is still
+    JSON (an identity that is a list, a root that is an object, an array nested 100,000 deep)
+    is as unreadable as a truncated one.
+
+    Raises:
+        UserError: naming the file: unreadable, not JSON, nested too deeply, or not of the
+            shape kittishape writes.
+    """
+    path = Path(path)
+    text = read_text(path, "run config")
+    try:
+        cfg = json.loads(text)
+    except (ValueError, RecursionError) as e:
+        why = "nested too deeply" if isinstance(e, RecursionError) else "not JSON"
+        raise UserError(f"{path} is unreadable ({why})") from None
+    ident = cfg.get("identity") if isinstance(cfg, dict) else None
+    if not isinstance(ident, dict):
+        raise UserError(f"{path} is unreadable (no identity object)")
+    bad = [k for k, types in _TYPES.items() if k in ident
+           and (not isinstance(ident[k], types) or isinstance(ident[k], bool))]
+    if bad:
+        raise UserError(f"{path} is unreadable (identity {', '.join(bad)} of the wrong type)")
+    return cfg
 
 
 def _json_num(v: Any) -> Any:
@@ -195,8 +249,8 @@ def run_name(rd: Path, seq_dirs: list[Path], taken: dict) -> str:
     cfg = seq_dirs[0] / "config.json"
     name = rd.name
     try:
-        name = str(json.loads(cfg.read_text(encoding="utf-8"))["identity"]["method"])
-    except (OSError, ValueError, KeyError, TypeError):
+        name = str(read_run_config(cfg)["identity"].get("method", name))
+    except UserError:
         pass  # no or a damaged config.json: the folder's name will do
     while name in taken:
         name = f"{name}'"

@@ -1,6 +1,7 @@
 """Reaching an existing Dask scheduler (``--scheduler``): the address checked before any work, and
 a first contact that tells a scheduler from a closed port, a silent server or another protocol
-within :data:`CONNECT_TIMEOUT_S`.
+within :data:`CONNECT_TIMEOUT_S`; and a cluster's shutdown without its workers' noise
+(:func:`quiet_shutdown`).
 
 Dask's own client waits 30 s for a closed port, and for ever for a server that accepts and never
 answers; a service speaking another protocol sends bytes that its reader takes for a message
@@ -14,6 +15,7 @@ from __future__ import annotations
 import re
 import socket
 import time
+from contextlib import contextmanager
 
 from kittishape.errors import UserError
 
@@ -101,3 +103,30 @@ def _is_handshake(body: bytes) -> bool:
         return bool(frames) and isinstance(msgpack.loads(frames[0], raw=False), dict)
     except Exception:  # whatever another protocol's bytes make of the decoders
         return False
+
+
+@contextmanager
+def quiet_shutdown(client):
+    """Dask's loggers at CRITICAL while a cluster shuts down: this process's and (``client``:
+    a cluster of ours) its workers'."""
+    import logging
+
+    log = logging.getLogger("distributed")
+    level = log.level
+    log.setLevel(logging.CRITICAL)
+    if client is not None:
+        try:
+            client.run(quiet_logs)
+        except Exception:  # workers already gone: nothing left to say anything
+            pass
+    try:
+        yield
+    finally:
+        log.setLevel(level)
+
+
+def quiet_logs() -> None:
+    """Dask's loggers at CRITICAL in this process (run on each worker before a shutdown)."""
+    import logging
+
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)

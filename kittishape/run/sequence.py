@@ -2,7 +2,8 @@
 
 :func:`run_sequence` is the whole job for one sequence (the library's ``complete --seq S``). A
 batch run (:mod:`kittishape.run.batch`) calls one function per unit of work instead, each in
-any process: :func:`plan_sequence` (tracks, results folder, what is left to do),
+any process: :func:`check_sequence` (tracks, the results folder checked: nothing written yet),
+:func:`plan_sequence` (the results folder set up, what is left to do),
 :func:`stream_tracklets` (some of the pending tracklets), :func:`finish_sequence` (tables,
 ``run.json``).
 """
@@ -46,18 +47,31 @@ class SequencePlan:
     label: str  # the progress bar's
 
 
-def plan_sequence(cfg: PipelineConfig, method: CompletionMethod, quiet: bool, overwrite: bool,
-                  strict: bool, say: Say) -> SequencePlan:
+def check_sequence(cfg: PipelineConfig, method: CompletionMethod, quiet: bool, overwrite: bool,
+                   strict: bool, say: Say) -> CompletionPipeline:
     """Read a sequence's calib and tracks (NoTracksError / UserError: this sequence fails),
-    then check and set up its results folder (UserError: the run stops)."""
+    then check its results folder, writing nothing (FolderError: the run stops)."""
     p = CompletionPipeline(cfg, quiet=quiet, overwrite=overwrite, method=method,
                            strict=strict, say=say, lock=False)
-    tracklets = p.tracklets
+    _ = p.tracklets
+    try:
+        p.check()
+    except UserError as e:
+        raise FolderError(str(e)) from None
+    return p
+
+
+def plan_sequence(cfg: PipelineConfig, method: CompletionMethod, quiet: bool, overwrite: bool,
+                  strict: bool, say: Say, checked: CompletionPipeline | None = None
+                  ) -> SequencePlan:
+    """Set up a sequence's results folder and find what is left to do (UserError: the run
+    stops); ``checked``: what :func:`check_sequence` returned for it (else it runs here)."""
+    p = checked or check_sequence(cfg, method, quiet, overwrite, strict, say)
     try:
         pending = {t.key for t in p.prepare()}
     except UserError as e:
         raise FolderError(str(e)) from None
-    return SequencePlan(tracklets, pending, p.skipped, p.label)
+    return SequencePlan(p.tracklets, pending, p.skipped, p.label)
 
 
 class FolderError(UserError):

@@ -63,6 +63,19 @@ class NormalisedFrame:
         return transform(np.asarray(pts, np.float64), np.linalg.inv(self.obj_to_velo)) / self.scale
 
 
+MIN_BOX_DIAG = 0.01  # metres: a smaller box is no object, and its normalised crop (points /
+# diagonal) overflows what a network's float32 distances can hold
+
+
+def degenerate(row: TrackRow) -> str | None:
+    """Why a box cannot be cropped and normalised (its diagonal is under :data:`MIN_BOX_DIAG`),
+    or None; such a frame is recorded as ``bad_box`` with this reason."""
+    diag = box_diagonal(row)
+    if diag >= MIN_BOX_DIAG:
+        return None
+    return f"degenerate box: diagonal {diag:.3g} m, under {MIN_BOX_DIAG:g} m"
+
+
 def resample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     """Resample (k, 3) points to exactly (n, 3): a random subset, or all plus random repeats."""
     k = len(points)
