@@ -35,7 +35,9 @@ class TemporalMethod(CompletionMethod):
         pad_to: run every batch at this many rows (dummy rows discarded). Matrix products round
             differently at different row counts, so without it a tracklet's output would depend
             in its last bits on how many tracklets happen to share its batch (and a resumed run,
-            which skips finished tracklets, would not reproduce an uninterrupted one).
+            which skips finished tracklets, would not reproduce an uninterrupted one). They
+            round differently by row too: the stream keeps each crop's row
+            (:mod:`kittishape.run.batches`).
     """
 
     name = "temporal"

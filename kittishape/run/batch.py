@@ -2,19 +2,23 @@
 
 :func:`run_batch` is what ``kittishape complete`` runs, for one sequence or fifty:
 
-1. take the results folder's lock (:mod:`kittishape.run.lock`) and load the method once;
-2. :func:`_plan`: per sequence, read calib and tracks, check / write ``config.json`` and cut the
-   tracklets into *groups* of about ``group_frames`` box-frames (a long sequence becomes several
-   units of work; a short one is one). A sequence whose calib or tracks cannot be read fails
-   here, in one line, and the others go on; a results folder that cannot take the run (other
-   settings, a file in the way, a corrupt config.json) stops the run before any work;
+1. check ``--scheduler`` (:mod:`kittishape.run.scheduler`) and cap ``--workers``
+   (:mod:`kittishape.run.limits`), take the results folder's lock (:mod:`kittishape.run.lock`)
+   and load the method once;
+2. :func:`_plan`: per sequence, read calib and tracks and check its folder; then write every
+   ``config.json`` and cut the tracklets into *groups* of about ``group_frames`` box-frames (a
+   long sequence becomes several units of work; a short one is one). A sequence whose calib or
+   tracks cannot be read fails here, in one line, and the others go on; a results folder that
+   cannot take the run (other settings, a file in the way, a corrupt config.json) stops the run
+   before anything is written;
 3. :func:`_execute_serial` or :func:`_execute_dask`: stream every group's pending tracklets,
    then finish each sequence (tables from its ``track.json`` files, ``run.json``);
 4. :func:`write_summary`: one row per sequence in ``OUT/summary.csv``, from the files on disk.
 
 Serial and distributed runs execute the same groups with the same functions, so their outputs are
 identical, byte for byte (serial runs never import Dask). Groups are fixed by the tracklets alone
-(not by what is left to do), so a resumed run batches like an uninterrupted one. With
+(not by what is left to do), and each batches a frame's crops in the rows the whole sequence
+gives them (:mod:`kittishape.run.batches`), so neither the groups nor a resume move a byte. With
 ``--workers N`` the tasks go to a Dask ``LocalCluster`` of N processes on 127.0.0.1; with
 ``--scheduler tcp://HOST:PORT`` to an existing cluster, whose workers must see the KITTI root,
 the weights and the results folder at the same paths (docs/batch.md). Each worker process
