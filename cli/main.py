@@ -34,7 +34,7 @@ class _Group(click.Group):
             _fail(str(e), 2)
         except click.UsageError as e:  # click's own three-line block, as one line
             where = e.ctx.command_path if e.ctx is not None else ctx.command_path
-            _fail(f"{e.format_message()} (see {where} --help)", 2)
+            _fail(f"{e.format_message().rstrip('.')} (see {where} --help)", 2)
         except KeyboardInterrupt:
             click.echo("kittishape: interrupted (finished tracklets are kept)", err=True)
             sys.exit(130)
