@@ -1,6 +1,8 @@
 """The adversarial sweep of issue 21, kept in the suite: one test per contract break it found
 (``test_caseNN_*``, NN = the issue's number), driven through the CLI, and kill / interrupt trials
-at a small size.
+at a small size (SIGKILL, SIGTERM, SIGINT of a serial run once the first tracklet of a batch has
+finished; a ``--workers 2`` run's whole process group). Every ``test_caseNN`` failed on main
+before the fixes (case 9 in about half the runs: it races Dask's shutdown).
 
 Every case is one of "nothing lost" (a symlinked lock, a user's folder, a full disk), "one line
 and a clear exit status" (no traceback, no hang: the hang cases run in a subprocess with a
@@ -668,3 +670,30 @@ def test_killed_then_rerun_is_byte_identical(kill_root, tmp_path, sig):
     assert tree(out) == tree(tmp_path / "ref")
     assert not (out / ".kittishape.lock").exists()
 
+
+
+@pytest.mark.slow
+def test_workers_run_killed_with_its_process_group_then_rerun_is_byte_identical(kill_root,
+                                                                               tmp_path):
+    """A ``--workers 2`` run whose driver and workers are all killed at once (the whole
+    process group), then run again serially: the serial run's files."""
+    args = ["complete", "--seq", 5, "--root", kill_root, "--tracks", "gt", "--method",
+            "accumulate", "--group-frames", 4, "-q"]
+    assert run(*args, "--out", tmp_path / "ref").exit_code == 0
+    out = tmp_path / "o"
+    proc = subprocess.Popen(spawn_args(*args, "--out", out, "--workers", 2), cwd=REPO,
+                            start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.monotonic()
+        while proc.poll() is None and time.monotonic() - t0 < 240 and not any(
+                (out / "0005").glob("*/track.json")):
+            time.sleep(0.005)
+        assert proc.poll() is None, "the run ended before it could be killed"
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=60)
+    assert not (out / "0005" / "frames.csv").exists()  # killed mid-run
+    res = run(*args, "--out", out)
+    assert res.exit_code == 0, res.output
+    assert tree(out) == tree(tmp_path / "ref")
