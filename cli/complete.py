@@ -95,6 +95,12 @@ def _frames(_ctx, _param, value: str | None) -> tuple[int, int] | None:
 @click.option("--pose-refine/--no-pose-refine", default=True, show_default=True,
               help="temporal: refine each box by ICP of its crop onto the network's coarse "
               "completion (yaw only for upright cars; docs/design.md).")
+@click.option("--pose-gate/--no-pose-gate", default=True, show_default=True,
+              help="temporal: keep the tracker's box for crops under 30 points, its heading "
+              "under 50, and above those the network's ground-plane centre and the mean of "
+              "the tracker's and the registration's headings; with --offline, smooth each "
+              "tracklet's boxes forward and backward (docs/design.md, 'The pose gate'). "
+              "--no-pose-gate: the registration's box as it is.")
 @click.option("--workers", type=click.IntRange(1), default=1, show_default=True,
               help="Run sequences in parallel on a Dask LocalCluster of this many processes "
                    "(1: serial, no Dask); at most one per core and as many as the memory holds "
@@ -113,7 +119,8 @@ def _frames(_ctx, _param, value: str | None) -> tuple[int, int] | None:
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar, notes or tables.")
 def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, min_score, frames,
              classes, n_points, margin, ground, min_points, max_gap, precision, offline,
-             pose_refine, workers, scheduler, group_frames, strict, overwrite, seed, quiet) -> None:
+             pose_refine, pose_gate, workers, scheduler, group_frames, strict, overwrite, seed,
+             quiet) -> None:
     """Complete every tracked car of one or many sequences, frame by frame.
 
     Writes OUT/SSSS/TTTT/FFFFFF.ply (normalised canonical frame), FFFFFF_velo.ply (velodyne
@@ -149,7 +156,7 @@ def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, mi
         seq=seqs[0], root=str(root), split=split, tracks=tracks, out=str(out), method=method,
         weights=str(weights) if weights else None, batch_size=batch_size, min_score=min_score,
         frames=frames, seed=seed, classes=tuple(classes), max_gap=max_gap, n_out=2048,
-        precision=precision, offline=offline, pose_refine=pose_refine,
+        precision=precision, offline=offline, pose_refine=pose_refine, pose_gate=pose_gate,
         crop=CropConfig(margin=margin, ground=ground, min_points=min_points),
     )
     opts = BatchOptions(workers=workers, scheduler=scheduler, strict=strict, overwrite=overwrite,

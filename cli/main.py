@@ -2,8 +2,9 @@
 
 The commands, one module per group: :mod:`.complete` (``complete``, ``consistency``,
 ``report``), :mod:`.simulate` (``simulate``, ``sim-report``, ``sim-dims``, ``make-data``,
-``gallery``), :mod:`.research` (``train``, ``evaluate``, ``make-template``, ``benchmark``,
-``model-info``). Commands parse options and call the library, which checks and writes.
+``gallery``), :mod:`.research` (``train``, ``evaluate``, ``evaluate-boxes``,
+``evaluate-crops``, ``make-template``, ``benchmark``, ``model-info``). Commands parse
+options and call the library, which checks and writes.
 """
 
 from __future__ import annotations
@@ -84,7 +85,8 @@ def cli() -> None:
 
 for _command in (complete.complete, complete.consistency, complete.report, simulate.simulate,
                  simulate.sim_report, simulate.sim_dims, simulate.make_data, simulate.gallery,
-                 research.train, research.evaluate, research.make_template, research.benchmark,
+                 research.train, research.evaluate, research.evaluate_boxes,
+                 research.evaluate_crops, research.make_template, research.benchmark,
                  research.model_info):
     cli.add_command(_command)
 

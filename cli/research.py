@@ -1,5 +1,5 @@
-"""The research commands: ``train``, ``evaluate``, ``make-template``, ``benchmark``,
-``model-info``."""
+"""The research commands: ``train``, ``evaluate``, ``evaluate-boxes``, ``evaluate-crops``,
+``make-template``, ``benchmark``, ``model-info``."""
 
 from __future__ import annotations
 
@@ -222,3 +222,120 @@ def model_info(weights, preset) -> None:
     from kittishape.research.bench import model_info as info
 
     click.echo(info(load_net(weights, preset)))
+
+
+def _runs(_ctx, _param, values: tuple[str, ...]) -> dict[str, Path]:
+    out = {}
+    for v in values:
+        name, sep, folder = v.partition("=")
+        if not sep or not name or not folder:
+            raise click.BadParameter(f"expected NAME=RESULTS_FOLDER, got {v!r}")
+        if not Path(folder).is_dir():
+            raise click.BadParameter(f"results folder not found: {folder}")
+        out[name] = Path(folder)
+    return out
+
+
+@click.command("evaluate-boxes")
+@click.option("--real-root", type=click.Path(path_type=Path), required=True,
+              help="KITTI tracking root (training/velodyne, calib, label_02), e.g. "
+                   "../shared/data/kitti/tracking.")
+@click.option("--tracks", type=click.Path(path_type=Path), required=True,
+              help="Tracker output: an AB3DMOT data_0 folder (SSSS.txt per sequence).")
+@click.option("--seq", "seq_spec", default="all", show_default=True, metavar="SEQS",
+              help="Sequences (12, 0-20, 0,12) or all: every one with scans, label_02 and "
+                   "tracks.")
+@click.option("--method", "methods", default="temporal,temporal:offline", show_default=True,
+              callback=_csv_choice(tuple(METHODS), VARIANTS),
+              help="Methods run through complete's pipeline and scored (NAME[:VARIANT], as "
+                   "evaluate --method); a gated run's box before its gate is scored too.")
+@click.option("--run", "runs", multiple=True, callback=_runs, metavar="NAME=FOLDER",
+              help="Also score an existing complete results folder (of the same tracks), "
+                   "e.g. before=results/main; repeatable.")
+@click.option("--out", type=click.Path(path_type=Path), default=Path("results/evaluate-boxes"),
+              show_default=True, help="Folder for the runs (runs/) and the tables.")
+@click.option("--max-dist", type=click.FloatRange(0, min_open=True), default=2.0,
+              show_default=True, help="Largest ground-plane centre distance of a match (m).")
+@click.option("--min-iou", type=click.FloatRange(0, 1), default=0.1, show_default=True,
+              help="Smallest bird's-eye-view IoU of a match.")
+@click.option("--fit-gate", is_flag=True,
+              help="Also fit the pose gate's thresholds on each sequence and confirm them on "
+                   "the others (gate_fit.csv).")
+@click.option("--overwrite", is_flag=True, help="Replace the tables and the runs.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress, notes or tables.")
+def evaluate_boxes(real_root, tracks, seq_spec, methods, runs, out, max_dist, min_iou,
+                   fit_gate, overwrite, quiet) -> None:
+    """Score tracker boxes and refined boxes against label_02 on real sequences: centre,
+    yaw (mod 180°, flips counted) and l/w/h errors, per sequence and pooled, by crop points
+    and by range (boxes matched one to one per frame by ground-plane centre distance with a
+    BEV IoU gate). Writes boxes_tables.csv / .md and boxes_records.csv."""
+    from kittishape import progress
+    from kittishape.research.eval_boxes import evaluate_boxes as run
+    from kittishape.research.eval_boxes import format_tables, real_sequences
+    from kittishape.run.batch import parse_seqs
+
+    if not (real_root / "training").is_dir():
+        raise UserError(f"no 'training' folder under {real_root}")
+    if not tracks.is_dir():
+        raise UserError(f"tracks folder not found: {tracks}")
+    seqs = parse_seqs(seq_spec, lambda: real_sequences(real_root, tracks))
+
+    def note(msg: str) -> None:
+        if not quiet:
+            progress.note(msg)
+
+    got = run(real_root, tracks, out, seqs, methods, runs, max_dist, min_iou, fit_gate,
+              overwrite, quiet, note)
+    if not quiet:
+        click.echo(format_tables(got["tables"]))
+        if "gate_fit" in got:
+            click.echo("\nGate fit (fit on one sequence, confirm on the other):")
+            click.echo(got["gate_fit"].to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    click.echo(f"tables -> {out}")
+
+
+@click.command("evaluate-crops")
+@click.option("--real-root", type=click.Path(path_type=Path), required=True,
+              help="KITTI tracking root (training/velodyne, calib, label_02).")
+@click.option("--seq", "seq_spec", default="all", show_default=True, metavar="SEQS",
+              help="Sequences (12, 0,12) or all: every one with scans and label_02.")
+@click.option("--draws", type=click.IntRange(1), default=20, show_default=True,
+              help="Perturbations of every label box per error model.")
+@click.option("--error", "errors", default="kitti,paper", show_default=True,
+              callback=_csv_choice(("kitti", "paper")),
+              help="Error models: kitti (the KITTI-like tracker, kittishape.sim.tracker), "
+                   "paper (±20° / ±0.1 diagonal of the normalised input).")
+@click.option("--method", "methods", default="temporal", show_default=True,
+              callback=_csv_choice(tuple(METHODS), VARIANTS),
+              help="Methods (NAME[:VARIANT]); a gated one's box before its gate is scored "
+                   "too.")
+@click.option("--out", type=click.Path(path_type=Path), default=Path("results/evaluate-crops"),
+              show_default=True, help="Folder for the tables.")
+@click.option("--batch-size", type=click.IntRange(1), default=64, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--overwrite", is_flag=True, help="Replace the tables.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress, notes or tables.")
+def evaluate_crops(real_root, seq_spec, draws, errors, methods, out, batch_size, seed,
+                   overwrite, quiet) -> None:
+    """Real crops with known truth: every labelled Car / Van box of real sequences seen
+    through boxes of an error model, completed and refined, scored against the label box by
+    crop points. Writes crops_tables.csv / .md and crops_records.csv."""
+    from kittishape import progress
+    from kittishape.research.eval_real_crops import evaluate_crops as run
+    from kittishape.research.eval_real_crops import label_sequences
+    from kittishape.run.batch import parse_seqs
+
+    if not (real_root / "training").is_dir():
+        raise UserError(f"no 'training' folder under {real_root}")
+    seqs = parse_seqs(seq_spec, lambda: label_sequences(real_root))
+
+    def note(msg: str) -> None:
+        if not quiet:
+            progress.note(msg)
+
+    got = run(real_root, out, seqs, methods, draws, errors, seed, batch_size, overwrite,
+              quiet, note)
+    if not quiet:
+        click.echo(got["markdown"])
+    click.echo(f"tables -> {out}")
+

@@ -62,7 +62,8 @@ def test_temporal_method_outputs_and_velodyne_frame(tiny_root: Path, tmp_path: P
         assert canon.shape == (2048, 3)
         rot = rotvec_to_matrix(np.array([r.align_rx, r.align_ry, r.align_rz]))
         t = np.array([r.align_tx, r.align_ty, r.align_tz])
-        assert np.degrees(np.linalg.norm(matrix_to_rotvec(rot))) > 5  # a real correction
+        # a real correction (the pose gate keeps half of the network's turn of this box)
+        assert np.degrees(np.linalg.norm(matrix_to_rotvec(rot))) > 2
         # velodyne = tracker box ∘ (R, t)⁻¹ applied to the canonical output
         o2v = calib.rect_to_velo @ box_to_rect_pose(r.h, r.w, r.l, r.x, r.y, r.z, r.ry)
         diag = np.sqrt(r.h**2 + r.w**2 + r.l**2)

@@ -34,9 +34,11 @@ METHODS: dict[str, str] = {
 
 # evaluate's method suffixes (NAME:VARIANT), each needing a capability: offline = two passes,
 # scored on the second, as `complete --offline`; align2 = the alignment applied twice (realign);
-# noicp = the alignment as it is, without the pose refinement (pose_refine) complete applies
-VARIANTS = ("offline", "align2", "noicp")
-_VARIANT_NEEDS = {"offline": "offline", "align2": "realign", "noicp": "pose_refine"}
+# noicp = the alignment as it is, without the pose refinement (pose_refine) complete applies;
+# nogate = the refined pose as it is, without the pose gate (complete --no-pose-gate)
+VARIANTS = ("offline", "align2", "noicp", "nogate")
+_VARIANT_NEEDS = {"offline": "offline", "align2": "realign", "noicp": "pose_refine",
+                  "nogate": "pose_refine"}
 
 
 def register(name: str, target: str | type[CompletionMethod]) -> None:
@@ -88,6 +90,8 @@ def variant_options(spec: str, options: MethodOptions) -> tuple[str, MethodOptio
         options = replace(options, offline=True)
     if "noicp" in variants:
         options = replace(options, pose_refine=False)
+    if "nogate" in variants:
+        options = replace(options, pose_gate=False)
     if "align2" in variants:
         options = replace(options, align_iters=2)
     return name, options

@@ -26,11 +26,18 @@ class Completion:
         points: (M, 3) float32 in the canonical normalised object frame (disturbance undone).
         rotation: (3, 3) R and translation (3,) t with ``canonical = R · input + t``; identity
             for methods that do not align.
+        network_pose: the (R, t) the method itself found, where a gate then chose another
+            (``temporal``: the registration's, before :mod:`kittishape.methods.pose_gate`);
+            None: the alignment is the method's own.
+        decision: how the alignment was chosen (the gate's ``tracker`` / ``centre`` /
+            ``fused`` / ``network``, or ``smoothed`` offline); empty for methods without a gate.
     """
 
     points: np.ndarray
     rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
     translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    network_pose: tuple[np.ndarray, np.ndarray] | None = None
+    decision: str = ""
 
     def to_tracker_frame(self) -> np.ndarray:
         """(M, 3) the output in the tracker box's normalised frame: R⁻¹ (points − t)."""
@@ -48,7 +55,7 @@ class Capabilities:
             in the results folder's identity, and the precision and the batch size count there
             too (batches run at a fixed row count: :attr:`MethodOptions.batch_size`).
         pose_refine: has the pose refinement switch (``--pose-refine/--no-pose-refine``; it
-            counts in the identity).
+            counts in the identity), and with it the pose gate's (``--pose-gate``).
         offline: has an offline mode (``--offline``: :attr:`CompletionMethod.passes` > 1).
         realign: its alignment can be applied again to its own output (evaluate's ``:align2``).
         io_threads: the stream reads, crops and writes on helper threads beside it: worth it
@@ -80,6 +87,7 @@ class MethodOptions:
     template: Path | None = None  # template: the template file (None: weights/template.npz)
     batch_size: int | None = None  # network: every batch padded to this many rows (bit-exact)
     pose_refine: bool = True  # with Capabilities.pose_refine
+    pose_gate: bool = True  # with Capabilities.pose_refine: the refined box gated (pose_gate)
     offline: bool = False  # with Capabilities.offline
     align_iters: int = 1  # with Capabilities.realign: the alignment applied this many times
 

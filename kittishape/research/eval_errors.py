@@ -131,19 +131,33 @@ def mesh_cars(folder: Path, draw: int, n_frames: int, seed: int = 0) -> list[Eva
     return cars
 
 
+def sensor_pose(ob: Observation, t: int) -> np.ndarray:
+    """(4, 4) frame ``t``'s tracker box in the "sensor" frame of the evaluation: the car's true
+    metric frame, the same in every frame (a car standing still: the views' motion is already
+    in the stored partials). ``aligned = rot · partial + trans`` in units of the tracker
+    diagonal, so the box is [rot | trans · diag]."""
+    m = np.eye(4)
+    m[:3, :3] = ob.rot[t].astype(np.float64)
+    m[:3, 3] = ob.trans[t].astype(np.float64) * ob.diag
+    return m
+
+
 def frames_of(ob: Observation, key: str, track_id: int) -> list[NormalisedFrame]:
     """The observation's frames as the pipeline builds them from a scan.
 
-    The "sensor" frame is the tracker box's metric frame (``obj_to_velo`` = I): every CD is
-    invariant to where the box is, so nothing is lost.
+    ``obj_to_velo`` places each tracker box where it is relative to the car
+    (:func:`sensor_pose`), so that a method that reads where the boxes are (the pose gate's
+    upright test, the offline smoother) sees a tracklet as the pipeline shows it one; every
+    CD is invariant to the frame. The rows hold the box sizes only (no method reads their
+    position).
     """
     out = []
     for t in range(len(ob.partial)):
         l, w, h = (float(x) for x in ob.box[t] * ob.diag)
         row = TrackRow(frame=t, track_id=track_id, type="Car", h=h, w=w, l=l, x=0.0, y=0.0,
                        z=0.0, ry=0.0)
-        out.append(NormalisedFrame(key, row, ob.partial[t], ob.observed[t], np.eye(4),
-                                   ob.diag))
+        out.append(NormalisedFrame(key, row, ob.partial[t], ob.observed[t],
+                                   sensor_pose(ob, t), ob.diag))
     return out
 
 
@@ -215,9 +229,8 @@ def evaluate_cars(methods: dict[str, CompletionMethod], cars: list[EvalCar], mod
                    crop=CropSpec()) for c in cars]
     frames = [frames_of(ob, f"{c.set}/{c.name}", k) for k, (c, ob) in enumerate(zip(cars, obs))]
     n_frames = len(obs[0].partial) if obs else 0
-    # the truth in each frame's sensor frame (true surface in the true box), metric
-    truth = [[((ob.gt.astype(np.float64) - ob.trans[t]) @ ob.rot[t]) * ob.diag
-              for t in range(n_frames)] for ob in obs]
+    # the truth in the sensor frame (the true surface in the true box, metric: sensor_pose)
+    truth = [ob.gt.astype(np.float64) * ob.diag for ob in obs]
     base = [{"set": c.set, "error": model, "draw": draw, "car": c.name} for c in cars]
     recs: list[dict] = []
     for k, (c, ob) in enumerate(zip(cars, obs)):
@@ -230,7 +243,7 @@ def evaluate_cars(methods: dict[str, CompletionMethod], cars: list[EvalCar], mod
                 gt2 = (c.gt2 / ob.scale).astype(np.float32)
                 if t == 0:  # two samples of the truth: the same in every frame
                     floor = _cd_batch([gt2], [ob.gt])[0]
-                placed = _cd_batch([gt2.astype(np.float64) * ob.diag], [truth[k][t]])[0]
+                placed = _cd_batch([frames[k][t].to_velo(gt2)], [truth[k]])[0]
                 recs.append({**base[k], "method": FLOOR, "frame": t + 1, "shape_cd": floor,
                              "e2e_cd": floor})
                 recs.append({**base[k], "method": TRUE_SHAPE, "frame": t + 1,
@@ -241,7 +254,7 @@ def evaluate_cars(methods: dict[str, CompletionMethod], cars: list[EvalCar], mod
             fr = [frames[k][t] for k in idx]
             shape = _cd_batch([cp.points for cp in comps], [obs[k].gt for k in idx])
             velo = [f.to_velo(cp.to_tracker_frame()) for f, cp in zip(fr, comps)]
-            e2e = _cd_batch(velo, [truth[k][t] for k in idx])
+            e2e = _cd_batch(velo, [truth[k] for k in idx])
             for j, (k, cp) in enumerate(zip(idx, comps)):
                 ob = obs[k]
                 r = pose_errors(np.asarray(cp.rotation, np.float64),

@@ -41,6 +41,8 @@ class PipelineConfig:
     precision: str = "fp32"
     offline: bool = False  # every frame's output draws on the whole tracklet (two passes)
     pose_refine: bool = True  # temporal: ICP of each crop onto its coarse completion
+    pose_gate: bool = True  # temporal: the refined box moved from the tracker's as far as the
+    # evidence allows (kittishape.methods.pose_gate; offline: the tracklet smoothed)
     crop: CropConfig = field(default_factory=CropConfig)
 
     def identity(self, weights_sha256: str | None = None) -> dict[str, Any]:
@@ -50,9 +52,10 @@ class PipelineConfig:
         content, so a moved file still matches and a changed ``$KITTISHAPE_WEIGHTS`` does not);
         ``precision`` and ``batch_size`` count for a network only (batches run at a fixed
         row count, so outputs are bit-exact for a given batch size whatever the batch-mates;
-        another batch size moves them by ~1e-7), ``pose_refine`` for a method that has it.
-        ``root`` and ``tracks`` are resolved (absolute, links followed); the pipeline adds
-        ``data``, what identifies the data there (:func:`data_identity`).
+        another batch size moves them by ~1e-7), ``pose_refine`` for a method that has it,
+        ``pose_gate`` where the pose refinement runs. ``root`` and ``tracks`` are resolved
+        (absolute, links followed); the pipeline adds ``data``, what identifies the data there
+        (:func:`data_identity`).
         """
         caps = capabilities(self.method)
         d = asdict(self)
@@ -62,6 +65,7 @@ class PipelineConfig:
         d["weights"] = weights_sha256 if caps.network else None
         d["precision"] = self.precision if caps.network else None
         d["pose_refine"] = self.pose_refine if caps.pose_refine else None
+        d["pose_gate"] = self.pose_gate if caps.pose_refine and self.pose_refine else None
         d["frames"] = list(d["frames"]) if d["frames"] else None
         d["classes"] = list(d["classes"])
         # where the data is, resolved: the same relative paths typed elsewhere are other data
@@ -104,7 +108,8 @@ def load_method(cfg: PipelineConfig) -> CompletionMethod:
     """Build the run's method (a network loads its weights)."""
     w, _ = resolve_weights(cfg)
     method = make_method(cfg.method, cfg.n_out, w, cfg.precision, batch_size=cfg.batch_size,
-                         pose_refine=cfg.pose_refine, offline=cfg.offline)
+                         pose_refine=cfg.pose_refine, pose_gate=cfg.pose_gate,
+                         offline=cfg.offline)
     if cfg.offline and not method.capabilities.offline:
         raise UserError(f"--offline: method '{cfg.method}' has no offline mode "
                         f"({' and '.join(_with('offline'))} have)")

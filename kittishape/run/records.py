@@ -4,7 +4,8 @@ Statuses: ``ok`` (completed), ``too_few_points`` (crop below ``--min-points``), 
 scan file for a tracked frame), ``bad_scan`` (the scan is unreadable or corrupt; ``reason``
 says why), ``bad_box`` (a box too small to normalise, ``reason``: its diagonal). The alignment
 columns: ``align_r*`` is the rotation vector [rad], ``align_t*`` the translation [normalised
-units], canonical = R · tracker_normalised + t.
+units], canonical = R · tracker_normalised + t. ``net_*`` is the method's own refined box
+before its pose gate (:mod:`kittishape.methods.pose_gate`), ``gate`` the gate's decision.
 
 PLYs per completed frame, in ``TTTT/``: ``FFFFFF.ply`` (normalised canonical object frame),
 ``FFFFFF_velo.ply`` (velodyne frame, refined pose), ``FFFFFF_obs.ply`` (the observed crop's
@@ -29,6 +30,7 @@ FRAME_COLUMNS = [
     "track_id", "tracklet", "type", "frame", "status", "n_points", "score", "h", "w", "l", "x",
     "y", "z", "ry", "ref_x", "ref_y", "ref_z", "ref_ry", "align_rx", "align_ry", "align_rz",
     "align_tx", "align_ty", "align_tz", "cd_gt_x1e4", "ply", "ply_velo", "reason",
+    "net_x", "net_y", "net_z", "net_ry", "gate",
 ]
 STATUSES = ("ok", "too_few_points", "no_scan", "bad_scan", "bad_box")
 
@@ -42,6 +44,8 @@ def record(tl: Tracklet, r: TrackRow, status: str, n: int, reason: str = "") -> 
         "ref_z": math.nan, "ref_ry": math.nan,
         **{f"align_{c}": math.nan for c in ("rx", "ry", "rz", "tx", "ty", "tz")},
         "cd_gt_x1e4": math.nan, "ply": "", "ply_velo": "", "reason": reason,
+        "net_x": math.nan, "net_y": math.nan, "net_z": math.nan, "net_ry": math.nan,
+        "gate": "",
     }
 
 
@@ -63,6 +67,10 @@ def write_output(track_dir: Path, tl: Tracklet, nf: NormalisedFrame, comp: Compl
         write_ply(d / f"{name}_world.ply", world, ("kittishape world frame (oxts)",))
     rec = record(tl, nf.row, "ok", nf.n_observed)
     rec.update(refined_box(nf, comp, calib))
+    if comp.network_pose is not None:  # the method's own box, before its gate
+        own = Completion(comp.points[:0], *comp.network_pose)
+        rec.update({f"net_{k[4:]}": v for k, v in refined_box(nf, own, calib).items()})
+    rec["gate"] = comp.decision
     rv = matrix_to_rotvec(comp.rotation)
     for k, axis in enumerate("xyz"):
         rec[f"align_r{axis}"] = float(rv[k])

@@ -17,6 +17,7 @@ Also here: finding the sequence folders of a results folder (``consistency``, ``
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -165,9 +166,12 @@ def read_track_json(p: Path) -> list[dict] | None:
             isinstance(r, dict) and {"frame", "status", "track_id", "tracklet"} <= r.keys()
             for r in recs):
         return None
-    for r in recs:  # records from before the type / reason columns
+    for r in recs:  # records from before the type / reason / gate columns
         r.setdefault("type", "")
         r.setdefault("reason", "")
+        r.setdefault("gate", "")
+        for k in ("net_x", "net_y", "net_z", "net_ry"):
+            r.setdefault(k, math.nan)
     return recs
 
 
