@@ -254,9 +254,9 @@ def _runs(_ctx, _param, values: tuple[str, ...]) -> dict[str, Path]:
                    "e.g. before=results/main; repeatable.")
 @click.option("--out", type=click.Path(path_type=Path), default=Path("results/evaluate-boxes"),
               show_default=True, help="Folder for the runs (runs/) and the tables.")
-@click.option("--max-dist", type=click.FloatRange(0, min_open=True), default=2.0,
+@click.option("--max-dist", type=Finite(0, min_open=True), default=2.0,
               show_default=True, help="Largest ground-plane centre distance of a match (m).")
-@click.option("--min-iou", type=click.FloatRange(0, 1), default=0.1, show_default=True,
+@click.option("--min-iou", type=Finite(0, 1), default=0.1, show_default=True,
               help="Smallest bird's-eye-view IoU of a match.")
 @click.option("--fit-gate", is_flag=True,
               help="Also fit the pose gate's thresholds on each sequence and confirm them on "
