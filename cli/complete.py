@@ -158,6 +158,13 @@ def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, mi
     if result.summary_problem():
         click.echo(f"kittishape: error: {result.summary_problem()}", err=True)
     done = [o for o in result.outcomes if o.summary is not None]
+    if offline:  # dataset production: each sequence's fused shapes, meshes and scores too
+        from kittishape.products.produce import fuse_after_complete
+
+        for o in done:
+            if o.summary.complete:
+                fuse_after_complete(o.summary.out_dir, quiet,
+                                    lambda m: click.echo(f"kittishape: warning: {m}", err=True))
     if not quiet:
         from kittishape.run.tables import format_summary_table, read_scores, scores_text
 

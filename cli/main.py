@@ -3,7 +3,8 @@
 The commands, one module per group: :mod:`.complete` (``complete``, ``consistency``,
 ``report``), :mod:`.simulate` (``simulate``, ``sim-report``, ``sim-dims``, ``make-data``,
 ``gallery``), :mod:`.research` (``train``, ``evaluate``, ``make-template``, ``benchmark``,
-``model-info``). Commands parse options and call the library, which checks and writes.
+``model-info``), :mod:`.products` (``fuse``, ``export``, ``fuse-eval``, ``fuse-bench``).
+Commands parse options and call the library, which checks and writes.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import os
 import sys
 
 import click
-from kittishape.cli import complete, research, simulate
+from kittishape.cli import complete, products, research, simulate
 
 from kittishape import settings
 from kittishape.errors import UserError, os_error_line
@@ -87,6 +88,7 @@ for _command in (complete.complete, complete.consistency, complete.report, simul
                  research.train, research.evaluate, research.make_template, research.benchmark,
                  research.model_info):
     cli.add_command(_command)
+products.register(cli)  # fuse, export, fuse-eval, fuse-bench
 
 
 def main() -> None:

@@ -16,17 +16,27 @@ import click
 @click.option("--frames", "n_frames", type=click.IntRange(1), default=40, show_default=True)
 @click.option("--cars", type=click.IntRange(0), default=6, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--meshes", type=click.Path(path_type=Path), default=None,
+              help="Folder of car meshes (*.obj, e.g. ../shared/data/meshes; validation only) "
+                   "driven instead of procedural cars, in turn from the sequence number on.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing sequence of that number.")
 @click.option("--quiet", "-q", is_flag=True)
-def simulate(seq, root, n_frames, cars, seed, overwrite, quiet) -> None:
-    """Simulate a KITTI tracking sequence: HDL-64E scans of procedural cars, calib, ground-truth
-    labels, AB3DMOT-like tracker output and the true complete shape of every track."""
+def simulate(seq, root, n_frames, cars, seed, meshes, overwrite, quiet) -> None:
+    """Simulate a KITTI tracking sequence: HDL-64E scans of procedural cars (or of --meshes),
+    calib, ground-truth labels, AB3DMOT-like tracker output and the true complete shape of
+    every track."""
     from kittishape import progress
     from kittishape.sim.sequence import check_new_sequence, simulate_sequence
 
+    source = None
+    if meshes is not None:
+        from kittishape.datasets.meshes import MeshCars, mesh_files
+
+        source = MeshCars(mesh_files(meshes), seq * cars)
     check_new_sequence(root, seq, overwrite)
     with progress.bar(length=n_frames, label=f"simulating {seq:04d}", quiet=quiet) as bar:
-        rep = simulate_sequence(root, seq, n_frames, cars, seed, progress=lambda _f: bar.update(1))
+        rep = simulate_sequence(root, seq, n_frames, cars, seed, progress=lambda _f: bar.update(1),
+                                cars=source)
     click.echo(f"{rep.frames} scans, {rep.cars} cars, {rep.points_per_scan:.0f} points/scan, "
                f"{rep.gt_rows} labels, {rep.tracker_rows} tracker rows in {rep.seconds:.1f} s "
                f"({rep.frames / rep.seconds:.1f} scans/s) -> {root / 'training'}")

@@ -26,6 +26,7 @@ FLOORS: list[set[str]] = [
     {"methods"},
     {"metrics"},
     {"run"},
+    {"products"},  # a finished run's fused shapes, meshes, scores, exports (issue 20)
     {"figures"},
     {"research"},
     {"cli", ""},  # "": the package's __init__ (the public API)
@@ -33,7 +34,8 @@ FLOORS: list[set[str]] = [
 FLOOR = {part: i for i, parts in enumerate(FLOORS) for part in parts}
 # what `complete`, `consistency` and `report` run on: never the simulator or the research tools
 INFERENCE = {"errors", "progress", "settings", "formats", "geometry", "neighbours", "native",
-             "tracking", "ops", "loss", "model", "methods", "metrics", "run", "figures",
+             "tracking", "ops", "loss", "model", "methods", "metrics", "run", "products",
+             "figures",
              "datasets.kitti_tracking", "datasets.pcn"}
 # the training data sets are made by the simulator (datasets/ and sim/ share a floor)
 NOT_INFERENCE = {"datasets.simcars", "datasets.meshes"}

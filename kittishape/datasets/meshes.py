@@ -167,3 +167,31 @@ def mesh_draw(path: Path, draw: int, seed: int = 0, n: int = 2048) -> MeshCarDra
     diag = math.sqrt(sum(d * d for d in dims))
     both = outer_surface_points(car, 2 * n, seed=int(rng.integers(2**31)))
     return MeshCarDraw(name, car, both[:n] / diag, both[n:] / diag, rng)
+
+
+class MeshCars:
+    """A simulated sequence's cars from mesh files (``kittishape simulate --meshes``; a
+    :class:`~kittishape.sim.sequence.CarSource`): car i is file ``first + i`` (in turn), scaled
+    to dims drawn from its seed; its true shape is the outer surface."""
+
+    def __init__(self, files: list[Path], first: int = 0) -> None:
+        if not files:
+            raise UserError("no mesh files")
+        self.files, self.first = [Path(f) for f in files], first
+
+    def file(self, i: int) -> Path:
+        return self.files[(self.first + i) % len(self.files)]
+
+    def make(self, i: int, seed: int) -> CarMesh:
+        return mesh_car(self.file(i), seed)
+
+    def truth(self, car: CarMesh, n: int, seed: int) -> np.ndarray:
+        return outer_surface_points(car, n, seed=seed)
+
+    def info(self, i: int) -> dict:
+        return {"mesh": str(self.file(i).resolve())}
+
+
+def mesh_car(path: Path, seed: int) -> CarMesh:
+    """A mesh file as a car of a simulated sequence: scaled to dims drawn from ``seed``."""
+    return load_mesh_car(path, sample_dims(np.random.default_rng(seed)), seed=seed)

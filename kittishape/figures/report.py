@@ -36,6 +36,7 @@ from kittishape.figures.panels import (
     pick,
     shape_axes,
 )
+from kittishape.figures.products import PRODUCTS_ROW, draw_products, fused_tracklets
 from kittishape.figures.render import DPI, new_figure
 from kittishape.figures.run_data import RunData
 
@@ -45,9 +46,11 @@ SCENE_SIZE = (17.0, 9.5)
 COMPARE_COL, COMPARE_ROW, COMPARE_METRICS = 2.6, 1.45, 3.2
 
 
-def track_figure_size(n_frames: int) -> tuple[int, int]:
-    """(width, height) in pixels of :func:`track_figure` with ``n_frames`` shape rows."""
-    return round(TRACK_WIDTH * DPI), round((TRACK_ROW * n_frames + TRACK_METRICS) * DPI)
+def track_figure_size(n_frames: int, products: bool = False) -> tuple[int, int]:
+    """(width, height) in pixels of :func:`track_figure` with ``n_frames`` shape rows (and
+    the fused tracklet's panel, ``products``)."""
+    extra = PRODUCTS_ROW if products else 0.0
+    return round(TRACK_WIDTH * DPI), round((TRACK_ROW * n_frames + TRACK_METRICS + extra) * DPI)
 
 
 def scene_figure_size() -> tuple[int, int]:
@@ -98,8 +101,12 @@ def track_figure(run: RunData, track: str, n_frames: int = 5):
         raise UserError(f"{run.seq_dir}: track {track} has no completed frame")
     sel = pick(list(ok.frame), n_frames)
     by_frame = {int(r.frame): r for r in ok.itertuples()}
-    fig = new_figure(TRACK_WIDTH, TRACK_ROW * len(sel) + TRACK_METRICS)
-    top, bottom = fig.subfigures(2, 1, height_ratios=[TRACK_ROW * len(sel), TRACK_METRICS])
+    fused = fused_tracklets(run.seq_dir, set(rows.tracklet.astype(str)))
+    heights = [TRACK_ROW * len(sel), TRACK_METRICS] + ([PRODUCTS_ROW] if fused else [])
+    fig = new_figure(TRACK_WIDTH, sum(heights))
+    top, bottom, *products = fig.subfigures(len(heights), 1, height_ratios=heights)
+    if fused:  # kittishape fuse's shape and mesh of the tracklet with the most outputs
+        draw_products(products[0], run.seq_dir, fused[0])
     fid = run.fidelity.set_index(["tracklet", "frame"])
     seq = run.sequence
     n_ok, n_all = len(ok), len(rows)

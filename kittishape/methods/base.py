@@ -59,6 +59,8 @@ class Capabilities:
         concurrent_steps: ``step`` may run on several threads at once for disjoint tracklets
             (the stream runs a frame's batches side by side, one torch thread each); its
             outputs do not depend on the torch thread count.
+        completes: its output is a whole shape in the canonical frame, not the crop itself
+            (``kittishape fuse`` fuses such outputs; ``raw``'s are the crops).
     """
 
     network: bool = False
@@ -67,6 +69,7 @@ class Capabilities:
     realign: bool = False
     io_threads: bool = False
     concurrent_steps: bool = False
+    completes: bool = True
 
 
 @dataclass(frozen=True)

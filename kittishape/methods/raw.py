@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from kittishape.methods.base import Completion, CompletionMethod
+from kittishape.methods.base import Capabilities, Completion, CompletionMethod
 from kittishape.tracking.frames import NormalisedFrame
 
 
@@ -12,6 +12,7 @@ class RawMethod(CompletionMethod):
     """Returns each frame's resampled crop unchanged."""
 
     name = "raw"
+    capabilities = Capabilities(completes=False)
 
     def new_state(self, seed: int) -> None:
         return None

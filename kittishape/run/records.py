@@ -29,6 +29,7 @@ FRAME_COLUMNS = [
     "track_id", "tracklet", "type", "frame", "status", "n_points", "score", "h", "w", "l", "x",
     "y", "z", "ry", "ref_x", "ref_y", "ref_z", "ref_ry", "align_rx", "align_ry", "align_rz",
     "align_tx", "align_ty", "align_tz", "cd_gt_x1e4", "ply", "ply_velo", "reason",
+    "quality", "expected_cd_x1e4",  # kittishape fuse puts them on the records (products/)
 ]
 STATUSES = ("ok", "too_few_points", "no_scan", "bad_scan", "bad_box")
 

@@ -29,6 +29,8 @@ from kittishape.formats.atomic import atomic_write_text, remove_stale_temps
 from kittishape.formats.kitti import read_text
 from kittishape.tracking.tracklets import Tracklet
 
+RESULTS_VERSION = 1  # config.json's "results_version": this folder layout (absent: 1)
+
 
 @dataclass
 class RunSummary:
@@ -106,7 +108,8 @@ class ResultsFolder:
             remove_stale_temps(out)
         atomic_write_text(out / "config.json", json.dumps(
             {"identity": json.loads(json.dumps(identity)), "resolved": resolved,
-             "method_config": method_config, "batch_size": batch_size}, indent=2, default=str))
+             "method_config": method_config, "batch_size": batch_size,
+             "results_version": RESULTS_VERSION}, indent=2, default=str))
 
     def has_config(self) -> bool:
         return (self.out_dir / "config.json").is_file()

@@ -7,6 +7,7 @@ above the ego's ground position, so in the velodyne frame the ground is at z = �
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -50,10 +51,14 @@ def _integrate(x: float, y: float, yaw: float, speed: float, yaw_rate: np.ndarra
     return out
 
 
-def make_scene(n_frames: int, n_cars: int, seed: int, lidar: LidarModel | None = None) -> Scene:
+def make_scene(n_frames: int, n_cars: int, seed: int, lidar: LidarModel | None = None,
+               make_car: Callable[[int, int], CarMesh] | None = None) -> Scene:
     """A random but plausible scene: cars ahead, oncoming and turning at 5–60 m, and rows of
     parked cars along both kerbs (:func:`~kittishape.sim.partials.parked_gap`), which hide
-    each other as real parked rows do."""
+    each other as real parked rows do.
+
+    ``make_car(i, seed)``: the i-th car from its seed [default: the procedural car of that
+    seed]; the scene's random stream is the same whichever builds the cars."""
     from kittishape.sim.partials import parked_gap
 
     returns = (lidar or LidarModel()).returns
@@ -66,7 +71,8 @@ def make_scene(n_frames: int, n_cars: int, seed: int, lidar: LidarModel | None =
     rows: dict[int, tuple[float, float, float]] = {}  # kerb side → (x, lateral, length) last
     for i in range(n_cars):
         kind = kinds[i % len(kinds)] if i < len(kinds) else str(rng.choice(kinds))
-        car = generate_car(int(rng.integers(1 << 30)))
+        car_seed = int(rng.integers(1 << 30))
+        car = make_car(i, car_seed) if make_car is not None else generate_car(car_seed)
         paint = returns.draw_paint(rng)
         rate = np.zeros(n_frames)
         if kind == "parked":  # the next car of a row along a kerb, bumper gaps as KITTI's

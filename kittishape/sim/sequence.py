@@ -8,6 +8,11 @@
     tracker/data_0/SSSS.txt      simulated AB3DMOT output (18 columns)
     shapes/SSSS/TTTT.npy         true complete shape per track id (GT and tracker ids),
                                  2048 points, metric object frame
+    shapes/SSSS/scene.json       how it was made: each car's style, dims and seed (and what
+                                 the car source adds: a mesh car's file)
+
+The cars are procedural unless a :class:`CarSource` gives others (the validation meshes:
+:class:`kittishape.datasets.meshes.MeshCars`, ``kittishape simulate --meshes``).
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -33,7 +39,7 @@ from kittishape.formats.kitti import (
 from kittishape.geometry.boxes import box_corners, rect_pose_to_box, transform
 from kittishape.sim.lidar import SIM_VERSION, LidarModel
 from kittishape.sim.scene import make_scene, render_frame
-from kittishape.sim.shapes import ground_truth_points
+from kittishape.sim.shapes import CarMesh, ground_truth_points
 from kittishape.sim.tracker import simulate_tracks
 
 # KITTI's calibration (2011_09_26 drive day): the values every KITTI sequence of that day uses
@@ -50,6 +56,19 @@ KITTI_CALIB = Calib(
                           [0.002024406, 0.01482454, 0.9998881, -0.7997231], [0, 0, 0, 1]]),
 )
 IMAGE_SIZE = (1242, 375)
+
+
+class CarSource(Protocol):
+    """Where a sequence's cars come from (procedural cars when there is none)."""
+
+    def make(self, i: int, seed: int) -> CarMesh:
+        """The i-th car of the scene, from its seed."""
+
+    def truth(self, car: CarMesh, n: int, seed: int) -> np.ndarray:
+        """(n, 3) its true shape, metric object frame."""
+
+    def info(self, i: int) -> dict:
+        """What scene.json records about the i-th car besides its style, dims and seed."""
 
 
 @dataclass
@@ -83,17 +102,20 @@ def _label(frame: int, tid: int, pose_velo: np.ndarray, dims: tuple[float, float
 
 
 def simulate_sequence(root: Path, seq: int, n_frames: int = 40, n_cars: int = 6, seed: int = 0,
-                      lidar: LidarModel = LidarModel(), progress=None) -> SimReport:
+                      lidar: LidarModel = LidarModel(), progress=None,
+                      cars: CarSource | None = None) -> SimReport:
     """Simulate and write one sequence (see module docstring).
 
     Args:
         progress: optional callable(frame) for a progress display.
+        cars: where the cars come from [default: procedural cars].
     """
     t0 = time.perf_counter()
     base = Path(root) / "training"
     name = f"{seq:04d}"
     rng = np.random.default_rng([seed, seq])
-    scene = make_scene(n_frames, n_cars, int(rng.integers(1 << 30)), lidar)
+    scene = make_scene(n_frames, n_cars, int(rng.integers(1 << 30)), lidar,
+                       cars.make if cars is not None else None)
     calib = KITTI_CALIB
     gt_rows: list[TrackRow] = []
     counts: dict[tuple[int, int], int] = {}
@@ -116,15 +138,18 @@ def simulate_sequence(root: Path, seq: int, n_frames: int = 40, n_cars: int = 6,
     trk, id_map = simulate_tracks(gt_rows, counts, seed=int(rng.integers(1 << 30)))
     atomic_write_text(base / "tracker" / "data_0" / f"{name}.txt",
                       "\n".join(format_track_line(r, with_score=True) for r in trk) + "\n")
-    shapes = {a.track_id: ground_truth_points(a.car, 2048, seed=a.car.seed) for a in scene.actors}
+    shapes = {a.track_id: (cars.truth(a.car, 2048, a.car.seed) if cars is not None
+                           else ground_truth_points(a.car, 2048, seed=a.car.seed))
+              for a in scene.actors}
     for tid, pts in shapes.items():
         _save_npy(base / "shapes" / name / f"{tid:04d}.npy", pts.astype(np.float32))
     for trk_id, gt_id in id_map.items():
         _save_npy(base / "shapes" / name / f"{trk_id:04d}.npy", shapes[gt_id].astype(np.float32))
     meta = {"seq": seq, "seed": seed, "frames": n_frames, "sim_version": SIM_VERSION,
             "cars": [{"track_id": a.track_id, "kind": a.kind, "style": a.car.style,
-                      "dims_lwh": [round(d, 4) for d in a.car.dims], "shape_seed": a.car.seed}
-                     for a in scene.actors],
+                      "dims_lwh": [round(d, 4) for d in a.car.dims], "shape_seed": a.car.seed,
+                      **(cars.info(k) if cars is not None else {})}
+                     for k, a in enumerate(scene.actors)],
             "tracker_ids": {str(k): v for k, v in id_map.items()}}
     atomic_write_text(base / "shapes" / name / "scene.json", json.dumps(meta, indent=2))
     return SimReport(n_frames, n_cars, total_pts / max(n_frames, 1), time.perf_counter() - t0,

@@ -1,0 +1,184 @@
+"""A triangle mesh per tracklet from its fused shape: open3d's screened Poisson reconstruction.
+
+1. **normals** by PCA over each point's neighbours, oriented **outward**: away from the car's
+   core, the segment along x through the box centre (a car is long: one centre point would
+   turn the normals of the bonnet and the boot sideways);
+2. **Poisson** at ``depth`` (an octree of 2^depth cells over ``scale`` × the points'
+   extent). Its surface is a level set of an indicator function, closed by construction, but
+   where two sheets nearly touch (a wheel in its arch) open3d's triangulation can pinch them
+   into edges of four faces, which are not manifold: at depth 6 over 1.1 × the extent (the
+   finest grid of the three) 55% of the procedural sequences' meshes were closed, over 1.3 ×
+   83%, over 1.5 × 93%, and at depth 5 all (coarser grids: fewer pinches, a smoother and less
+   accurate surface). So the mesh is made over 1.3 ×, tested, made again over 1.5 × if
+   pinched, then at depth − 1, and the first closed one is kept (``attempts``);
+3. **cleaning**: connected components below ``min_component`` of the faces (floating pieces)
+   and triangles with an edge longer than ``long_edge`` (slivers across a gap) are removed,
+   then degenerate and duplicated faces. On a Poisson surface of a whole car neither usually
+   finds anything; where it does the mesh is open, and the test below says so;
+4. **orientation**: faces counter-clockwise seen from outside (the enclosed volume positive).
+
+``watertight`` is tested, not assumed: every edge in exactly two faces, in opposite directions
+(a closed, consistently oriented surface), and every vertex manifold. open3d's own
+``is_watertight`` also rejects self-intersections; that test costs seconds per mesh, so the
+evaluation (:mod:`kittishape.research.fuse_eval`) runs it and :func:`mesh_points` does not.
+
+Ball pivoting, the other method the issue names, interpolates the points and leaves holes
+where they are sparse (the fused density varies by side), so it is rarely watertight; Poisson
+is used.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    """Settings of :func:`mesh_points` (lengths in the shape's normalised units)."""
+
+    depth: int = 6
+    scales: tuple[float, ...] = (1.3, 1.5)  # Poisson's box over the points' extent, in turn
+    coarser: bool = True  # then depth - 1 (at the first scale)
+    normal_k: int = 24  # neighbours for each normal
+    long_edge: float = 0.08
+    min_component: float = 0.01
+    threads: int = 1
+
+
+@dataclass
+class Mesh:
+    """A triangle mesh.
+
+    Attributes:
+        vertices: (V, 3) float64; triangles: (T, 3) int32, counter-clockwise from outside;
+        normals: (V, 3) unit vertex normals; watertight: closed and manifold (module docs);
+        depth: the Poisson depth used; attempts: Poisson runs made.
+    """
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    normals: np.ndarray
+    watertight: bool
+    depth: int = 0
+    attempts: int = 1
+
+
+def outward_normals(points: np.ndarray, k: int = 24) -> np.ndarray:
+    """(N, 3) unit normals of (N, 3) points (PCA of k neighbours), flipped to point away from
+    the core segment (:func:`core_point`)."""
+    import open3d as o3d
+
+    p = np.asarray(points, np.float64)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(k))
+    n = np.asarray(pcd.normals)
+    return n * np.where(((p - core_point(p)) * n).sum(1) < 0, -1.0, 1.0)[:, None]
+
+
+def core_point(points: np.ndarray) -> np.ndarray:
+    """(N, 3) the nearest point of each point on the core segment: along x through the
+    centre of the points' bounding box, shorter than the box's length by its larger cross
+    dimension (a point for a box that is not longest along x)."""
+    p = np.asarray(points, np.float64)
+    lo, hi = p.min(0), p.max(0)
+    c = (lo + hi) / 2
+    half = max((hi[0] - lo[0]) / 2 - max(hi[1] - lo[1], hi[2] - lo[2]) / 2, 0.0)
+    out = np.broadcast_to(c, p.shape).copy()
+    out[:, 0] = np.clip(p[:, 0], c[0] - half, c[0] + half)
+    return out
+
+
+def mesh_points(points: np.ndarray, cfg: MeshConfig = MeshConfig()) -> Mesh:
+    """The cleaned Poisson mesh of (N, 3) points, N ≥ 16 (see the module docstring)."""
+    import open3d as o3d
+
+    pts = np.asarray(points, np.float64)
+    if len(pts) < 16 or not np.isfinite(pts).all():
+        raise ValueError("mesh_points: need at least 16 finite points")
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.normals = o3d.utility.Vector3dVector(outward_normals(pts, cfg.normal_k))
+    tries = [(cfg.depth, s) for s in cfg.scales]
+    if cfg.coarser and cfg.depth > 1:
+        tries.append((cfg.depth - 1, cfg.scales[0]))
+    best, attempts = None, 0
+    for depth, scale in tries:
+        attempts += 1
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            m, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+                pcd, depth=depth, scale=scale, n_threads=cfg.threads)
+        _clean(m, cfg)
+        v, t = np.asarray(m.vertices).copy(), np.asarray(m.triangles, np.int64).copy()
+        closed = closed_manifold(t) and bool(m.is_vertex_manifold())
+        if best is None or closed:
+            best = (v, t, closed, depth)
+        if closed:
+            break
+    v, t, closed, depth = best
+    if signed_volume(v, t) < 0:
+        t = t[:, ::-1].copy()
+    return Mesh(v, t.astype(np.int32), vertex_normals(v, t), closed, depth, attempts)
+
+
+def _clean(mesh, cfg: MeshConfig) -> None:
+    """Small components, long triangles, degenerate and duplicated faces, in place."""
+    v = np.asarray(mesh.vertices)
+    t = np.asarray(mesh.triangles)
+    if cfg.long_edge > 0 and len(t):
+        e = np.stack([np.linalg.norm(v[t[:, a]] - v[t[:, b]], axis=1)
+                      for a, b in ((0, 1), (1, 2), (2, 0))], 1).max(1)
+        if (e > cfg.long_edge).any():
+            mesh.remove_triangles_by_mask(e > cfg.long_edge)
+    if len(mesh.triangles):
+        cluster, count, _ = mesh.cluster_connected_triangles()
+        cluster, count = np.asarray(cluster), np.asarray(count)
+        small = count[cluster] < cfg.min_component * len(cluster)
+        if small.any():
+            mesh.remove_triangles_by_mask(small)
+    mesh.remove_degenerate_triangles()
+    mesh.remove_duplicated_triangles()
+    mesh.remove_unreferenced_vertices()
+
+
+def closed_manifold(triangles: np.ndarray) -> bool:
+    """Whether (T, 3) faces form a closed, consistently oriented surface: every undirected
+    edge in exactly two faces, and every directed edge in one (T ≥ 1)."""
+    t = np.asarray(triangles, np.int64)
+    if not len(t):
+        return False
+    e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    und = np.sort(e, 1)
+    n = int(t.max()) + 1
+    _, cnt = np.unique(und[:, 0] * n + und[:, 1], return_counts=True)
+    _, dcnt = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)
+    return bool((cnt == 2).all() and (dcnt == 1).all())
+
+
+def signed_volume(vertices: np.ndarray, triangles: np.ndarray) -> float:
+    """The volume a closed mesh encloses, positive when its faces are counter-clockwise seen
+    from outside (the divergence theorem: Σ v0 · (v1 × v2) / 6)."""
+    a, b, c = (np.asarray(vertices, np.float64)[np.asarray(triangles)[:, i]] for i in range(3))
+    return float(np.einsum("ij,ij->", a, np.cross(b, c)) / 6.0)
+
+
+def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(V, 3) unit vertex normals: the area-weighted sum of the adjacent faces' normals."""
+    v = np.asarray(vertices, np.float64)
+    t = np.asarray(triangles, np.int64)
+    fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    n = np.zeros_like(v)
+    for i in range(3):
+        np.add.at(n, t[:, i], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def surface_samples(mesh: Mesh, n: int, seed: int = 0) -> np.ndarray:
+    """(n, 3) points uniform by area on the mesh (seeded)."""
+    rng = np.random.default_rng(seed)
+    v, t = mesh.vertices, np.asarray(mesh.triangles, np.int64)
+    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    tri = rng.choice(len(t), n, p=area / area.sum())
+    s, r = np.sqrt(rng.random(n))[:, None], rng.random(n)[:, None]
+    return (1 - s) * a[tri] + s * (1 - r) * b[tri] + s * r * c[tri]

@@ -1,0 +1,346 @@
+"""The products against truth on simulated sequences (``kittishape fuse-eval``).
+
+For each tracklet of finished runs on simulated sequences (``kittishape simulate``, with or
+without ``--meshes``), against the car's dense true shape (:mod:`~kittishape.research.fuse_truth`),
+all in the tracklet's canonical frame (unit: its median box diagonal):
+
+- **fused shape**: CD ×10⁴ of the fused shape (as written, ``n_points``) to truth, beside its
+  frames' outputs (2048 points each: the best one, found with the truth, and their mean), a
+  naive fusion (every output pooled, resampled to the same count) and, at equal density, the
+  fused shape resampled to 2048 points;
+- **mesh**: mesh → truth (points on the mesh to the true car's surface) and truth → mesh (the
+  dense true points to the mesh surface), mean distance in cm and the surface CD ×10⁴, beside
+  the fused points' (the same distance from them to the true surface; truth to the nearest
+  fused point); watertight as :func:`~kittishape.products.mesh.mesh_points` tests it and as
+  open3d's ``is_watertight`` (which also rejects self-intersections) does;
+- **quality**: Spearman's ρ of the predicted CD with the true CD over every output, the share
+  of the worst decile (by true CD) that the lowest-quality decile holds, and ρ per tracklet.
+
+:func:`calibrate` fits the two quality models on one set of runs (leave-one-sequence-out
+cross-validation picks the features: the fewest within 0.005 of the best ρ) and the report is
+made on another.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from kittishape.errors import UserError
+from kittishape.formats.atomic import atomic_write_text
+from kittishape.neighbours.search import chamfer_np, nn_sq_np
+from kittishape.products.fuse import FrameInput, FuseConfig, fuse, uniform_resample
+from kittishape.products.inputs import by_tracklet, check_run, load_frames, tracklet_scale
+from kittishape.products.mesh import MeshConfig, mesh_points, surface_samples
+from kittishape.products.produce import read_fidelity
+from kittishape.products.quality import (
+    BASE_FEATURES,
+    CALIBRATION,
+    FRAME_FEATURES,
+    TRACKLET_FEATURES,
+    LinearModel,
+    fit,
+    frame_features,
+    select,
+    tracklet_features,
+)
+from kittishape.research.fuse_truth import DenseTruth
+
+EQUAL = 2048  # the outputs' point count: the equal-density comparison
+MIN_MESH_OUTPUTS = 10  # the watertight share counts tracklets with this many outputs
+
+
+@dataclass
+class TrackletResult:
+    """One tracklet's figures (CD ×10⁴, tracklet units; distances in cm)."""
+
+    group: str  # run folder and sequence: the cross-validation's unit
+    key: str
+    mesh_car: bool
+    frame_cd: np.ndarray
+    x: np.ndarray  # (F, len(FRAME_FEATURES)) quality features
+    fused_cd: float
+    fused_equal_cd: float
+    union_cd: float
+    ablations: dict[str, float] = field(default_factory=dict)
+    mesh: dict[str, float] = field(default_factory=dict)
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def outputs(self) -> int:
+        return len(self.frame_cd)
+
+
+def _cd(a: np.ndarray, b: np.ndarray) -> float:
+    return 1e4 * chamfer_np(np.asarray(a, np.float64), np.asarray(b, np.float64))
+
+
+def naive_union(frames: list[FrameInput], n: int, seed: int = 0) -> np.ndarray:
+    """Every output pooled and resampled to n points: fusion without any of its steps."""
+    return uniform_resample(np.concatenate([f.output for f in frames]), n,
+                            np.random.default_rng(seed))
+
+
+def surface_distances(points: np.ndarray | None, mesh, truth_car, truth_points: np.ndarray,
+                      unit_cm: float) -> dict[str, float]:
+    """Accuracy (shape → true surface) and completeness (true points → shape) of a mesh
+    (``mesh``: vertices, triangles) or of points: mean distance (cm) each way and their
+    surface CD ×10⁴ (mean squared distances summed, normalised units)."""
+    import open3d as o3d
+
+    def scene_of(v, t):
+        s = o3d.t.geometry.RaycastingScene()
+        s.add_triangles(np.asarray(v, np.float32), np.asarray(t, np.uint32))
+        return s
+
+    def dist(scene, q):
+        return scene.compute_distance(o3d.core.Tensor(np.asarray(q, np.float32))).numpy()
+
+    true_scene = scene_of(truth_car[0], truth_car[1])
+    if mesh is not None:
+        a = dist(true_scene, surface_samples(mesh, len(truth_points)))
+        b = dist(scene_of(mesh.vertices, mesh.triangles), truth_points)
+    else:
+        a = dist(true_scene, points)
+        b = np.sqrt(nn_sq_np(truth_points, points))
+    a, b = a.astype(np.float64), b.astype(np.float64)
+    return {"acc_cm": float(a.mean() * unit_cm), "comp_cm": float(b.mean() * unit_cm),
+            "cd": float(1e4 * (np.mean(a * a) + np.mean(b * b)))}
+
+
+def collect(run_dirs: list[Path], fuse_cfg: FuseConfig = FuseConfig(),
+            mesh_cfg: MeshConfig | None = MeshConfig(), ablations: bool = False,
+            open3d_watertight: bool = False, progress=None) -> list[TrackletResult]:
+    """The figures of every fusable tracklet of the runs' simulated sequences
+    (``progress(message)`` once per sequence)."""
+    out: list[TrackletResult] = []
+    for rd in run_dirs:
+        rd = Path(rd)
+        seq_dirs = [rd] if (rd / "frames.csv").is_file() else sorted(
+            p for p in rd.iterdir() if (p / "frames.csv").is_file()) if rd.is_dir() else []
+        if not seq_dirs:
+            raise UserError(f"{rd}: no finished kittishape run (no frames.csv)")
+        for sd in seq_dirs:
+            info = check_run(sd)
+            shapes = Path(info.identity["root"]) / info.identity.get("split", "training") \
+                / "shapes" / sd.name
+            truth = DenseTruth(shapes)
+            fid = read_fidelity(sd)
+            if progress:
+                progress(f"fuse-eval: {rd.name}/{sd.name}")
+            for key, rows in by_tracklet(info.rows).items():
+                ok = [r for r in rows if r["status"] == "ok"]
+                tid = int(rows[0]["track_id"])
+                if len(ok) < fuse_cfg.min_outputs or truth.car_id(tid) is None:
+                    continue
+                out.append(_one(sd, rd, key, ok, truth, tid, fid.get(key, {}), fuse_cfg,
+                                mesh_cfg, ablations, open3d_watertight))
+    return out
+
+
+def _one(sd: Path, rd: Path, key: str, ok: list[dict[str, str]], truth: DenseTruth, tid: int,
+         fid: dict, fuse_cfg: FuseConfig, mesh_cfg: MeshConfig | None, ablations: bool,
+         o3d_wt: bool) -> TrackletResult:
+    from dataclasses import replace
+
+    scale = tracklet_scale(ok)
+    frames = load_frames(sd, ok, scale)
+    t_pts = truth.points(tid).astype(np.float64) / scale
+    t0 = time.perf_counter()
+    fused = fuse(frames, fuse_cfg)
+    secs = {"fuse": time.perf_counter() - t0}
+    res = TrackletResult(
+        f"{rd.name}/{sd.name}", key, truth.is_mesh(tid),
+        np.array([_cd(f.output, t_pts) for f in frames]),
+        frame_features(ok, [f.output for f in frames], fid, fused),
+        _cd(fused.points, t_pts),
+        _cd(uniform_resample(fused.points, EQUAL, np.random.default_rng(1)), t_pts),
+        _cd(naive_union(frames, fuse_cfg.n_points), t_pts), seconds=secs)
+    if ablations:
+        for name, cfg in (("no mirror", replace(fuse_cfg, mirror=False)),
+                          ("no crops", replace(fuse_cfg, use_observed=False)),
+                          ("no registration", replace(fuse_cfg, register=False)),
+                          ("equal weights", replace(fuse_cfg, weight_power=0.0))):
+            res.ablations[name] = _cd(fuse(frames, cfg).points, t_pts)
+    if mesh_cfg is not None:
+        t0 = time.perf_counter()
+        m = mesh_points(fused.points, mesh_cfg)
+        secs["mesh"] = time.perf_counter() - t0
+        car = truth.car(truth.car_id(tid))
+        tc = (car.vertices / scale, car.triangles)
+        cm = 100.0 * scale
+        res.mesh = {"watertight": float(m.watertight), "triangles": float(len(m.triangles)),
+                    **{f"mesh_{k}": v for k, v in surface_distances(None, m, tc, t_pts,
+                                                                    cm).items()},
+                    **{f"points_{k}": v for k, v in surface_distances(
+                        fused.points, None, tc, t_pts, cm).items()}}
+        if o3d_wt and len(frames) >= MIN_MESH_OUTPUTS:
+            import open3d as o3d
+
+            om = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(m.vertices),
+                                           o3d.utility.Vector3iVector(m.triangles))
+            res.mesh["watertight_open3d"] = float(om.is_watertight())
+    return res
+
+
+# ----------------------------------------------------------------------------- calibration
+def _groups(results: list[TrackletResult]) -> np.ndarray:
+    return np.concatenate([[r.group] * r.outputs for r in results])
+
+
+def _spearman(a: np.ndarray, b: np.ndarray) -> float:
+    from scipy.stats import spearmanr
+
+    ok = np.isfinite(a) & np.isfinite(b)
+    return float(spearmanr(a[ok], b[ok])[0]) if ok.sum() > 2 else math.nan
+
+
+def _cv_rho(x: np.ndarray, y: np.ndarray, g: np.ndarray, names: tuple[str, ...]) -> float:
+    pred = np.full(len(y), np.nan)
+    for grp in np.unique(g):
+        test = g == grp
+        if (~test).sum() < len(names) + 2:
+            continue
+        m = fit(x[~test], y[~test], names)
+        pred[test] = m.predict_log_cd(x[test])
+    return _spearman(pred, y)
+
+
+def _select(x: np.ndarray, y: np.ndarray, g: np.ndarray, names: tuple[str, ...],
+            max_k: int = 3) -> tuple[tuple[str, ...], float, list]:
+    """The features (subsets of ``names`` up to ``max_k``) by leave-one-group-out ρ: the
+    fewest within 0.005 of the best, then the best of those."""
+    scores = []
+    for k in range(1, max_k + 1):
+        for c in itertools.combinations(range(len(names)), k):
+            scores.append((_cv_rho(x[:, list(c)], y, g, tuple(names[i] for i in c)),
+                           tuple(names[i] for i in c)))
+    best = max(s for s, _ in scores if math.isfinite(s))
+    near = [(len(c), -s, c) for s, c in scores if math.isfinite(s) and s >= best - 0.005]
+    _, neg, chosen = min(near)
+    return chosen, -neg, sorted(scores, reverse=True)[:5]
+
+
+FRAME_CANDIDATES = BASE_FEATURES + ("trk_log_cross", "trk_log_residual", "trk_log_agreement")
+
+
+def calibrate(results: list[TrackletResult]) -> tuple[LinearModel, LinearModel, dict]:
+    """Fit the per-output and the per-tracklet model on ``results`` (see the module docs)."""
+    x = np.concatenate([r.x for r in results])
+    y = np.concatenate([r.frame_cd for r in results])
+    g = _groups(results)
+    cand = select(x, FRAME_FEATURES, FRAME_CANDIDATES)
+    feats, rho, top = _select(cand, y, g, FRAME_CANDIDATES)
+    frame_model = fit(select(x, FRAME_FEATURES, feats), y, feats)
+    tx = np.stack([tracklet_features(r.x, frame_model.predict_log_cd(
+        select(r.x, FRAME_FEATURES, feats))) for r in results])
+    ty = np.array([r.fused_cd for r in results])
+    tg = np.array([r.group for r in results])
+    tfeats, trho, ttop = _select(tx, ty, tg, TRACKLET_FEATURES, max_k=2)
+    tracklet_model = fit(select(tx, TRACKLET_FEATURES, tfeats), ty, tfeats)
+    info = {"frame_features": list(feats), "frame_cv_rho": rho,
+            "tracklet_features": list(tfeats), "tracklet_cv_rho": trho,
+            "frames": len(y), "tracklets": len(results),
+            "groups": sorted(set(g.tolist())),
+            "frame_top": [[s, list(c)] for s, c in top],
+            "tracklet_top": [[s, list(c)] for s, c in ttop]}
+    return frame_model, tracklet_model, info
+
+
+def write_calibration(frame_model: LinearModel, tracklet_model: LinearModel, info: dict,
+                      path: Path = CALIBRATION) -> Path:
+    atomic_write_text(Path(path), json.dumps({"frame": frame_model.to_dict(),
+                                              "tracklet": tracklet_model.to_dict(),
+                                              "fitted": info}, indent=1) + "\n")
+    return Path(path)
+
+
+# ---------------------------------------------------------------------------------- report
+def quality_figures(results: list[TrackletResult], frame_model: LinearModel,
+                    tracklet_model: LinearModel) -> dict[str, float]:
+    """ρ (predicted vs true CD) over outputs and over tracklets; the worst decile flagged."""
+    x = np.concatenate([r.x for r in results])
+    y = np.concatenate([r.frame_cd for r in results])
+    q, cd = frame_model.score(select(x, FRAME_FEATURES, frame_model.features))
+    worst = y >= np.quantile(y, 0.9)
+    flagged = q <= np.quantile(q, 0.1)
+    tx = np.stack([tracklet_features(r.x, frame_model.predict_log_cd(
+        select(r.x, FRAME_FEATURES, frame_model.features))) for r in results])
+    _, tcd = tracklet_model.score(select(tx, TRACKLET_FEATURES, tracklet_model.features))
+    within = [_spearman(frame_model.predict_log_cd(select(r.x, FRAME_FEATURES,
+                                                          frame_model.features)), r.frame_cd)
+              for r in results if r.outputs >= MIN_MESH_OUTPUTS]
+    return {"outputs": float(len(y)), "rho": _spearman(cd, y),
+            "worst_decile_flagged": float((worst & flagged).sum() / max(worst.sum(), 1)),
+            "rho_within_tracklet_median": float(np.nanmedian(within)) if within else math.nan,
+            "tracklets": float(len(results)),
+            "rho_tracklets": _spearman(tcd, np.array([r.fused_cd for r in results]))}
+
+
+def fused_table(results: list[TrackletResult]) -> list[dict]:
+    """Rows of the fused-shape table: one per car set (procedural, meshes) present."""
+    rows = []
+    for name, sel in (("procedural", [r for r in results if not r.mesh_car]),
+                      ("meshes", [r for r in results if r.mesh_car])):
+        if not sel:
+            continue
+        best = np.array([r.frame_cd.min() for r in sel])
+        mean = np.array([r.frame_cd.mean() for r in sel])
+        fz = np.array([r.fused_cd for r in sel])
+        eq = np.array([r.fused_equal_cd for r in sel])
+        un = np.array([r.union_cd for r in sel])
+        row = {"cars": name, "tracklets": len(sel), "best frame": best.mean(),
+               "mean frame": mean.mean(), "naive union": un.mean(), "fused": fz.mean(),
+               "fused <= best": float(np.mean(fz <= best)),
+               "fused / mean": float(np.mean(fz / mean)),
+               "fused@2048": eq.mean(), "@2048 <= best": float(np.mean(eq <= best)),
+               "@2048 / mean": float(np.mean(eq / mean))}
+        for k in sel[0].ablations:
+            row[k] = float(np.mean([r.ablations[k] for r in sel]))
+        rows.append(row)
+    return rows
+
+
+def mesh_table(results: list[TrackletResult]) -> list[dict]:
+    rows = []
+    for name, sel in (("procedural", [r for r in results if not r.mesh_car]),
+                      ("meshes", [r for r in results if r.mesh_car])):
+        sel = [r for r in sel if r.mesh]
+        if not sel:
+            continue
+        big = [r for r in sel if r.outputs >= MIN_MESH_OUTPUTS]
+        row = {"cars": name, "tracklets": len(sel), f"with >= {MIN_MESH_OUTPUTS}": len(big),
+               "watertight": float(np.mean([r.mesh["watertight"] for r in big]))
+               if big else math.nan}
+        o3d = [r.mesh["watertight_open3d"] for r in big if "watertight_open3d" in r.mesh]
+        if o3d:
+            row["open3d is_watertight"] = float(np.mean(o3d))
+        for what in ("mesh", "points"):
+            for k, label in (("acc_cm", "->truth cm"), ("comp_cm", "truth-> cm"),
+                             ("cd", "surface CD")):
+                row[f"{what} {label}"] = float(np.mean([r.mesh[f"{what}_{k}"] for r in sel]))
+        row["triangles"] = float(np.mean([r.mesh["triangles"] for r in sel]))
+        rows.append(row)
+    return rows
+
+
+def format_rows(rows: list[dict], digits: int = 2) -> str:
+    """A small fixed-width table (a header and one line per row)."""
+    if not rows:
+        return "(none)"
+    cols = list(rows[0])
+    cells = [[c for c in cols]] + [[_cell(r.get(c), digits) for c in cols] for r in rows]
+    w = [max(len(row[i]) for row in cells) for i in range(len(cols))]
+    return "\n".join("  ".join(v.rjust(w[i]) for i, v in enumerate(row)) for row in cells)
+
+
+def _cell(v, digits: int) -> str:
+    if isinstance(v, float):
+        return "" if not math.isfinite(v) else f"{v:.{digits}f}"
+    return str(v)
