@@ -178,7 +178,8 @@ def fuse_bench(run_dir, seq, tracklet, reps) -> None:
     if len(sds) > 1:
         raise UserError(f"{run_dir} holds several sequences: pass --seq")
     r = bench_fuse(sds[0], tracklet, reps)
-    click.echo(f"tracklet {r['tracklet']} ({r['outputs']} outputs), {r['threads']} threads, "
+    click.echo(f"tracklet {r['tracklet']} ({r['outputs']} outputs), one thread each (Poisson, the "
+               "baseline's torch steps), "
                f"median of {reps}, interleaved:")
     click.echo(f"  fuse {r['fuse_s']:.3f} s + mesh {r['mesh_s']:.3f} s = {r['total_s']:.3f} s "
                f"per tracklet ({r['total_s'] / r['outputs'] * 40:.3f} s per 40 outputs)")

@@ -63,3 +63,19 @@ def draw_products(subfig, seq_dir: Path, t: dict[str, str]) -> None:
         ax.text(0.5, 0.5, "no mesh (kittishape fuse --no-mesh)", ha="center", va="center",
                 fontsize=8, transform=ax.transAxes)
         ax.set_axis_off()
+
+
+def products_figure(seq_dir: Path, tracklet: str | None = None, width: float = 12.0):
+    """The products panel alone, for one fused tracklet [default: the one with the most
+    outputs]; a :class:`~matplotlib.figure.Figure`."""
+    from kittishape.errors import UserError
+    from kittishape.figures.render import new_figure
+
+    got = read_rows(Path(seq_dir) / "tracklets.csv")
+    keys = {r["tracklet"] for r in got[1]} if got else set()
+    rows = fused_tracklets(seq_dir, {tracklet} if tracklet else keys)
+    if not rows:
+        raise UserError(f"{seq_dir}: no fused tracklet {tracklet or ''} (kittishape fuse first)")
+    fig = new_figure(width, PRODUCTS_ROW * width / 17.0 * 1.25)
+    draw_products(fig, seq_dir, rows[0])
+    return fig

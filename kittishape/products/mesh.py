@@ -10,7 +10,8 @@
    finest grid of the three) 55% of the procedural sequences' meshes were closed, over 1.3 ×
    83%, over 1.5 × 93%, and at depth 5 all (coarser grids: fewer pinches, a smoother and less
    accurate surface). So the mesh is made over 1.3 ×, tested, made again over 1.5 × if
-   pinched, then at depth − 1, and the first closed one is kept (``attempts``);
+   pinched, then at depth − 1 over each, and the first watertight one is kept
+   (``attempts``; if none is, the first);
 3. **cleaning**: connected components below ``min_component`` of the faces (floating pieces)
    and triangles with an edge longer than ``long_edge`` (slivers across a gap) are removed,
    then degenerate and duplicated faces. On a Poisson surface of a whole car neither usually
@@ -40,7 +41,7 @@ class MeshConfig:
 
     depth: int = 6
     scales: tuple[float, ...] = (1.3, 1.5)  # Poisson's box over the points' extent, in turn
-    coarser: bool = True  # then depth - 1 (at the first scale)
+    coarser: bool = True  # then depth - 1 (at each scale)
     normal_k: int = 24  # neighbours for each normal
     long_edge: float = 0.08
     min_component: float = 0.01
@@ -101,7 +102,7 @@ def mesh_points(points: np.ndarray, cfg: MeshConfig = MeshConfig()) -> Mesh:
     pcd.normals = o3d.utility.Vector3dVector(outward_normals(pts, cfg.normal_k))
     tries = [(cfg.depth, s) for s in cfg.scales]
     if cfg.coarser and cfg.depth > 1:
-        tries.append((cfg.depth - 1, cfg.scales[0]))
+        tries += [(cfg.depth - 1, s) for s in cfg.scales]
     best, attempts = None, 0
     for depth, scale in tries:
         attempts += 1
@@ -110,7 +111,8 @@ def mesh_points(points: np.ndarray, cfg: MeshConfig = MeshConfig()) -> Mesh:
                 pcd, depth=depth, scale=scale, n_threads=cfg.threads)
         _clean(m, cfg)
         v, t = np.asarray(m.vertices).copy(), np.asarray(m.triangles, np.int64).copy()
-        closed = closed_manifold(t) and bool(m.is_vertex_manifold())
+        closed = (closed_manifold(t) and bool(m.is_vertex_manifold())
+                  and not near_contact(v, t))
         if best is None or closed:
             best = (v, t, closed, depth)
         if closed:
@@ -153,6 +155,27 @@ def closed_manifold(triangles: np.ndarray) -> bool:
     _, cnt = np.unique(und[:, 0] * n + und[:, 1], return_counts=True)
     _, dcnt = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)
     return bool((cnt == 2).all() and (dcnt == 1).all())
+
+
+def near_contact(vertices: np.ndarray, triangles: np.ndarray, gap: float = 5e-4) -> bool:
+    """Whether two vertices closer than ``gap`` share no face: two sheets of the surface
+    nearly touch there. Where a Poisson surface pinches, open3d's self-intersection test
+    finds the faces around such a pair (at gaps of 1e-6 to 1e-4 on the meshes' sequences, at
+    vertex spacings near 1e-2), so this finds what it finds, in a few milliseconds instead of
+    seconds."""
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(vertices, np.float64)
+    t = np.asarray(triangles, np.int64)
+    pairs = cKDTree(v).query_pairs(gap, output_type="ndarray")
+    if not len(pairs):
+        return False
+    n = len(v)
+    e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]], t[:, [1, 0]], t[:, [2, 1]],
+                        t[:, [0, 2]]])
+    # a pair of vertices of one face is an edge; any other close pair is a contact
+    linked = np.isin(pairs[:, 0] * n + pairs[:, 1], e[:, 0] * n + e[:, 1])
+    return bool((~linked).any())
 
 
 def signed_volume(vertices: np.ndarray, triangles: np.ndarray) -> float:
