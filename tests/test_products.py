@@ -379,3 +379,23 @@ def test_min_quality_keeps_the_better_outputs(fused_run, tmp_path):
     frames = m[m.kind == "frame"]
     assert len(frames) == sum(v >= cut for v in q) and (frames.quality >= cut).all()
     assert set(m[m.kind == "tracklet"].tracklet) == set(frames.tracklet)
+
+
+def test_simulate_with_meshes_drives_them_and_stores_their_truth(tmp_path):
+    """``simulate --meshes``: the cars are the mesh files (in turn), their true shape is the
+    outer surface, and the dense truth rebuilt from scene.json is the same surface."""
+    from kittishape.research.fuse_truth import DenseTruth
+    from tests.helpers import SHARED, need
+
+    folder = need(SHARED / "meshes")
+    res = run("simulate", "--seq", 1, "--out", tmp_path, "--frames", 2, "--cars", 2,
+              "--meshes", folder, "--quiet")
+    assert res.exit_code == 0, res.output
+    shapes = tmp_path / "training" / "shapes" / "0001"
+    scene = json.loads((shapes / "scene.json").read_text())
+    files = sorted(folder.glob("*.obj"))
+    assert [Path(c["mesh"]).name for c in scene["cars"]] == [files[2].name, files[3].name]
+    stored = np.load(shapes / "0001.npy")
+    dense = DenseTruth(shapes, n=4096).points(1)
+    diag = math.sqrt(sum(d * d for d in scene["cars"][0]["dims_lwh"]))
+    assert np.sqrt(nn_sq_np(stored, dense)).mean() < 0.01 * diag
