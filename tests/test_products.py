@@ -399,3 +399,20 @@ def test_simulate_with_meshes_drives_them_and_stores_their_truth(tmp_path):
     dense = DenseTruth(shapes, n=4096).points(1)
     diag = math.sqrt(sum(d * d for d in scene["cars"][0]["dims_lwh"]))
     assert np.sqrt(nn_sq_np(stored, dense)).mean() < 0.01 * diag
+
+
+def test_report_of_a_fused_tracklet_has_the_products_panel(fused_run, tmp_path):
+    from matplotlib.image import imread
+
+    from kittishape.figures.report import track_figure_size
+
+    t, _ = _first_fused(fused_run)
+    res = run("report", fused_run, "--track", t["tracklet"], "--frames", 2, "--out",
+              tmp_path / "t.png", "--quiet")
+    assert res.exit_code == 0, res.output
+    img = imread(tmp_path / "t.png")
+    w, h = track_figure_size(2, products=True)
+    assert img.shape[:2] == (h, w) and h > track_figure_size(2)[1]
+    panel = img[-int(h * 0.12):, :, :3]  # the bottom strip: the fused shape's teal points
+    teal = (panel[..., 1] > 0.4) & (panel[..., 0] < 0.2) & (panel[..., 2] > 0.4)
+    assert teal.sum() > 500
