@@ -25,7 +25,6 @@ least-squares fit gives it exactly (to float32 rounding) without the dataset or 
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import shutil
@@ -172,11 +171,12 @@ def _export_tracklet(seq_dir: Path, key: str, rows: list[dict[str, str]],
         return
     tq = num(trow.get("quality", ""))
     d = track_dir(seq_dir, int(rows[0]["track_id"]), key)
-    rec = json.loads((d / "fused.json").read_text(encoding="utf-8"))
-    quality = {int(f["frame"]): f for f in rec["frames"]}
     ok = [r for r in rows if r["status"] == "ok"]
+    # the scores as frames.csv shows them (what a user picks --min-quality from)
+    quality = {int(r["frame"]): {k: num(r.get(k, "")) for k in ("quality", "expected_cd_x1e4")}
+               for r in ok}
     keep = [r for r in ok if min_quality is None
-            or quality.get(int(r["frame"]), {}).get("quality", -1.0) >= min_quality]
+            or quality[int(r["frame"])]["quality"] >= min_quality]
     summary.left_out_outputs += len(ok) - len(keep)
     if not keep:  # every output below --min-quality: the tracklet goes too
         summary.left_out_tracklets += 1
@@ -220,7 +220,7 @@ def _export_tracklet(seq_dir: Path, key: str, rows: list[dict[str, str]],
     for r in keep:
         f = int(r["frame"])
         pose = poses[f]
-        fq = quality.get(f, {})
+        fq = quality[f]
         row = _manifest_row("frame", seq, r, fq)
         if fmt == "ply":
             write_ply(tdir / f"{f:06d}_shape_velo.ply", _place(pose["refined"], shape),

@@ -55,6 +55,7 @@ from kittishape.products.quality import (
 
 PRODUCTS_VERSION = 1  # fused.json's layout; another value is made again
 QUALITY_COLUMNS = ["quality", "expected_cd_x1e4"]
+TEXT_COLUMNS = ("tracklet", "type", "status", "reason", "shape", "mesh")
 TRACKLET_COLUMNS = [
     "track_id", "tracklet", "type", "status", "reason", "frames", "outputs", "first_frame",
     "last_frame", "scale_m", "h", "w", "l", "points", "observed", "mirrored", "mean_residual",
@@ -185,7 +186,7 @@ def _fuse_locked(info: RunInfo, opts: FuseOptions, quiet: bool, say) -> FuseSumm
                     and (old["tracklet"]["status"] != "fused"
                          or all(p.is_file() for p in products))):
                 rec = old
-                summary.reused += 1
+                summary.reused += rec["tracklet"]["status"] == "fused"
             else:
                 rec = _fuse_tracklet(seq_dir, d, key, rows, ok, opts, fid.get(key, {}),
                                      frame_model, tracklet_model)
@@ -202,7 +203,9 @@ def _fuse_locked(info: RunInfo, opts: FuseOptions, quiet: bool, say) -> FuseSumm
             for f in rec["frames"]:
                 per_frame[(key, int(f["frame"]))] = f
             _score_records(d / "track.json", {int(f["frame"]): f for f in rec["frames"]})
-    atomic_write_text(seq_dir / "tracklets.csv", to_csv(summary.rows, TRACKLET_COLUMNS, "%.6g"))
+    rows = [{k: (None if v == "" and k not in TEXT_COLUMNS else v) for k, v in r.items()}
+            for r in summary.rows]
+    atomic_write_text(seq_dir / "tracklets.csv", to_csv(rows, TRACKLET_COLUMNS, "%.6g"))
     _rewrite_frames(seq_dir, info, per_frame)
     if summary.reused and not quiet:
         say(f"{seq_dir.name}: {summary.reused} tracklet(s) fused before with these settings: "
@@ -215,7 +218,8 @@ def _fuse_tracklet(seq_dir: Path, d: Path, key: str, rows: list[dict[str, str]],
                    fid: dict[int, tuple[float, float]], frame_model, tracklet_model) -> dict:
     """One tracklet's products (files written) and its record."""
     first = rows[0]
-    t = {c: "" for c in TRACKLET_COLUMNS}
+    t: dict = {c: None for c in TRACKLET_COLUMNS}  # None: empty, and numbers stay numbers
+    t.update(reason="", shape="", mesh="")
     t.update(track_id=int(first["track_id"]), tracklet=key, type=first.get("type", ""),
              frames=len(rows), outputs=len(ok), first_frame=int(rows[0]["frame"]),
              last_frame=int(rows[-1]["frame"]))
