@@ -15,24 +15,9 @@ from kittishape.errors import UserError
 
 def seq_dirs_of(run_dirs: tuple[Path, ...], seq: int | None) -> list[Path]:
     """Each RUN_DIR as its finished sequence folders (RUN_DIR itself, or RUN_DIR/SSSS)."""
-    out: list[Path] = []
-    for rd in run_dirs:
-        if not rd.is_dir():
-            raise UserError(f"results folder not found: {rd}")
-        if (rd / "frames.csv").is_file():
-            out.append(rd)
-            continue
-        if seq is not None:
-            sd = rd / f"{seq:04d}"
-            if not (sd / "frames.csv").is_file():
-                raise UserError(f"{sd}: no finished run of sequence {seq:04d}")
-            out.append(sd)
-            continue
-        found = sorted(p for p in rd.iterdir() if (p / "frames.csv").is_file())
-        if not found:
-            raise UserError(f"{rd}: no finished kittishape run (no SSSS/frames.csv)")
-        out += found
-    return out
+    from kittishape.run.results import sequence_dirs
+
+    return [sd for rd in run_dirs for sd in sequence_dirs(Path(rd), seq)]
 
 
 @click.command()

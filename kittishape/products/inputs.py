@@ -8,7 +8,6 @@ whose method has nothing to fuse, is refused in one line (:func:`check_run`).
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,12 +45,13 @@ def check_run(seq_dir: Path) -> RunInfo:
     if not (seq_dir / "frames.csv").is_file() or not cfg_path.is_file():
         raise UserError(f"{seq_dir}: not a finished kittishape run (no frames.csv / "
                         "config.json)")
-    try:
-        cfg = json.loads(cfg_path.read_text(encoding="utf-8"))
-        identity = cfg["identity"]
-        method = str(identity["method"])
-    except (OSError, ValueError, KeyError, TypeError):
-        raise UserError(f"{cfg_path}: unreadable or not a kittishape run config") from None
+    from kittishape.run.results import read_run_config
+
+    cfg = read_run_config(cfg_path)
+    identity = cfg["identity"]
+    if not isinstance(identity.get("method"), str):
+        raise UserError(f"{cfg_path} is unreadable (no method in its identity)")
+    method = identity["method"]
     from kittishape.run.results import RESULTS_VERSION
 
     version = cfg.get("results_version", 1)  # absent: the layout before the field was written
