@@ -76,10 +76,14 @@ def _csv_choice(allowed, variants: tuple[str, ...] = ()):
               help="KITTI-like boxes looser than the car: each axis enlarged by a factor "
               "uniform in [1, 1 + slack] (e.g. 0.04,0.10,0.05 for mirrors, bumpers and roof "
               "loads inside a box); 0,0,0: boxes fit the body.")
+@click.option("--paper-crop", is_flag=True,
+              help="Under the paper's disturbance, cut each lidar view and the road and "
+              "neighbours around it by the true box first (as a real label box's crop is); "
+              "default: the whole clean view. Needs data from sim-v3 on.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--quiet", "-q", is_flag=True)
 def train(stage, data, run_dir, steps, batch_size, lr, preset, kind, error, frames, precision,
-          init, device, until, rot_weight, box_slack, seed, quiet) -> None:
+          init, device, until, rot_weight, box_slack, paper_crop, seed, quiet) -> None:
     """Train one stage of the temporal completion network (resumes from RUN/stageK.ckpt)."""
     from kittishape.research.train import LossWeights, TrainConfig, stage_init
     from kittishape.research.train import train as run_train
@@ -90,7 +94,7 @@ def train(stage, data, run_dir, steps, batch_size, lr, preset, kind, error, fram
                                 batch_size=batch_size, lr=lr, preset=preset, kind=kind,
                                 error=error, frames=frames, precision=precision, seed=seed,
                                 init=str(init) if init else None, device=device,
-                                until=until, box_slack=slack),
+                                until=until, box_slack=slack, paper_crop=paper_crop),
                     LossWeights(rot=rot_weight), quiet=quiet)
     click.echo(f"stage {stage} weights -> {out}")
 

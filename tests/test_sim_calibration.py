@@ -154,6 +154,14 @@ def test_crops_take_the_context_the_box_holds():
     # the paper's protocol feeds whole views: no context
     ob = observe([car], car, dims, "paper", rng, 64, crop=CropSpec(), context=[ctx])
     assert len(ob.observed[0]) == 50
+    # --paper-crop: cut by the true box first, then disturbed by ±20°: the same 51 points,
+    # the disturbance undone by the observation's own alignment
+    ob = observe([car], car, dims, "paper", rng, 64, crop=CropSpec(), context=[ctx],
+                 paper_crop=True)
+    assert len(ob.observed[0]) == 51
+    back = ob.observed[0].astype(np.float64) @ ob.rot[0].T.astype(np.float64) + ob.trans[0]
+    assert np.isclose(back * diag, [0.0, 0.85, 0.0], atol=1e-4).all(1).any()
+    assert not np.allclose(ob.rot[0], np.eye(3), atol=1e-3)  # it was disturbed
 
 
 def test_simulator_version_is_in_every_cache_key(tmp_path, monkeypatch):

@@ -188,13 +188,16 @@ class SimCarsDataset(torch.utils.data.Dataset):
         first_frames: take views 0..T-1 (evaluation) instead of a random window (training).
         disturb: False is ``error="none"`` without cropping (the undisturbed ablation).
         n_input: distinct points kept per view before lifting to ``n_points`` (Table IX).
+        paper_crop: lidar views under the paper's disturbance cut by the true box with their
+            context (the road, neighbours) first, as a real label box's crop is
+            (:func:`kittishape.sim.pose_error.observe`); default: the whole clean view.
     """
 
     def __init__(self, root: Path, split: str, n_frames: int = 3, n_points: int = 2048,
                  kind: str = "mix", disturb: bool = True, first_frames: bool = False,
                  seed: int = 0, n_input: int | None = None, limit: int | None = None,
-                 error: str = "paper", box_slack: tuple[float, float, float] = (0.0, 0.0, 0.0)
-                 ) -> None:
+                 error: str = "paper", box_slack: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 paper_crop: bool = False) -> None:
         files = sorted((Path(root) / split).glob("shard_*.npz"))
         if not files:
             from kittishape.errors import UserError
@@ -208,7 +211,7 @@ class SimCarsDataset(torch.utils.data.Dataset):
             self.index = self.index[:limit]
         self.n_frames, self.n_points, self.kind = n_frames, n_points, kind
         self.disturb, self.first_frames, self.seed = disturb, first_frames, seed
-        self.n_input, self.error = n_input, error
+        self.n_input, self.error, self.paper_crop = n_input, error, paper_crop
         self.noise = TrackerNoise(box_slack=tuple(float(x) for x in box_slack))
         self.epoch = 0
 
@@ -253,11 +256,12 @@ class SimCarsDataset(torch.utils.data.Dataset):
         views = [self.view(item, kind, v) for v in frames]
         model = pick_model(self.error, rng) if self.disturb else "none"
         context = None
-        if kind == "lidar" and self.disturb and model != "paper":
+        if kind == "lidar" and self.disturb and (model != "paper" or self.paper_crop):
             context = [self.context(item, v) for v in frames]
         return observe(views, self.gt(item), self.dims(item), model, rng, self.n_points,
                        crop=CropSpec() if self.disturb else None, n_input=self.n_input,
-                       noise=self.noise, context=context)
+                       noise=self.noise, context=context,
+                       paper_crop=self.paper_crop and kind == "lidar")
 
     def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
         ob = self.observation(item)

@@ -70,6 +70,7 @@ class TrainConfig:
     device: str = "auto"
     until: int | None = None  # stop (checkpointed) after this step; the schedule spans `steps`
     box_slack: tuple[float, float, float] = (0.0, 0.0, 0.0)  # KITTI-like boxes looser than cars
+    paper_crop: bool = False  # ±20° lidar views cut by the true box with their clutter
 
     @property
     def n_frames(self) -> int:
@@ -173,7 +174,7 @@ def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = 
     bf16 = use_bf16(cfg.precision, dev)
     ds = SimCarsDataset(Path(cfg.data), "train", n_frames=n_frames,
                         n_points=net.cfg.n_points, kind=cfg.kind, seed=cfg.seed,
-                        error=cfg.error, box_slack=cfg.box_slack)
+                        error=cfg.error, box_slack=cfg.box_slack, paper_crop=cfg.paper_crop)
     log_path = run / "loss.csv"
     columns = ["stage", "step", "loss", *LOG_TERMS, "lr", "seconds"]
     if log_path.is_file():  # a resumed run keeps its log's columns (older logs lack "rot")

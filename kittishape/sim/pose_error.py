@@ -103,7 +103,7 @@ def observe(views: list[np.ndarray], gt: np.ndarray, dims: tuple[float, float, f
             model: str, rng: np.random.Generator, n_points: int,
             crop: CropSpec | None = CropSpec(), n_input: int | None = None,
             noise: TrackerNoise = TrackerNoise(), distance: float | None = None,
-            context: list[np.ndarray] | None = None) -> Observation:
+            context: list[np.ndarray] | None = None, paper_crop: bool = False) -> Observation:
     """See ``views`` (each (k, 3), true normalised frame) through boxes drawn from ``model``.
 
     Args:
@@ -117,6 +117,9 @@ def observe(views: list[np.ndarray], gt: np.ndarray, dims: tuple[float, float, f
             uniform in [10, 45] m per car, where KITTI's tracked cars mostly are).
         context: per view (c_k, 3) other returns near the box (the road, neighbours; true
             normalised frame), cut with the view by a cropping model's box.
+        paper_crop: under ``paper``, cut each view and its context by the true box first (as
+            ``evaluate-crops`` cuts a real label box before disturbing it), so the network
+            meets the clutter a real box holds under the paper's disturbance too.
     """
     if model not in ERROR_MODELS:
         raise ValueError(f"unknown pose-error model {model!r} (choose from {ERROR_MODELS})")
@@ -146,7 +149,8 @@ def observe(views: list[np.ndarray], gt: np.ndarray, dims: tuple[float, float, f
         t_e = -np.einsum("tij,tj->ti", r_e, c / d_t)
     else:
         r_e, t_e = np.tile(np.eye(3), (t, 1, 1)), np.zeros((t, 3))
-    do_crop = crop is not None and model != "paper"
+    true_crop = crop is not None and model == "paper" and paper_crop
+    do_crop = crop is not None and (model != "paper" or paper_crop)
     half = np.r_[dims_t[0] / 2, dims_t[1] / 2, dims_t[2] / 2]
     partial, aligned, observed = [], [], []
     for k, v in enumerate(views):
@@ -158,7 +162,7 @@ def observe(views: list[np.ndarray], gt: np.ndarray, dims: tuple[float, float, f
                 q_all = a_all @ r_e[k].T + t_e[k]
             else:
                 a_all, q_all = a, q
-            qm = q_all * d_t
+            qm = (a_all if true_crop else q_all) * d_t  # the box that cuts: true or tracker's
             keep = np.all(np.abs(qm) <= half + crop.margin, axis=1)
             keep &= qm[:, 2] >= -half[2] + crop.ground
             if keep.sum() >= crop.min_points:
