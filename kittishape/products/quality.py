@@ -23,7 +23,7 @@ A linear model of log(CD ×10⁴ to truth) on the standardised features, fitted 
 ``quality = c0 / (c0 + predicted CD)`` in (0, 1), 0.5 at the calibration set's median CD c0,
 higher is better. The tracklet's score is the same form over tracklet features
 (:data:`TRACKLET_FEATURES`) against the fused shape's CD. The calibration ships as
-``calibration.json`` beside this module (``kittishape fuse-eval --calibrate`` writes it).
+``calibration.json`` beside this module (``kittishape fuse-eval --write-calibration`` writes it).
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ def load_calibration(path: Path = CALIBRATION) -> tuple[LinearModel, LinearModel
         return LinearModel.from_dict(d["frame"]), LinearModel.from_dict(d["tracklet"])
     except (OSError, ValueError, KeyError, TypeError):
         raise UserError(f"{path}: the quality calibration is missing or unreadable "
-                        "(kittishape fuse-eval --calibrate writes it)") from None
+                        "(kittishape fuse-eval --write-calibration writes it)") from None
 
 
 def _log(v: float) -> float:
