@@ -632,8 +632,9 @@ def test_case27_duplicate_track_rows_warn_once_with_the_count(tiny_root, tmp_pat
 @pytest.fixture
 def kill_root(tiny_calib, tmp_path) -> Path:
     """Sequence 0005: track 10 (first in every batch) leaves at frame 3, track 11 goes on to
-    frame 23, so a run killed after 10 finished resumes 11 alone."""
-    root = make_sequence(tmp_path / "k", 5, 24, tiny_calib, cars=2)
+    frame 63, so a run killed after 10 finished resumes 11 alone (60 frames of 11 left: time
+    for the signal to land on a loaded machine, where 20 were sometimes done before it)."""
+    root = make_sequence(tmp_path / "k", 5, 64, tiny_calib, cars=2)
     lab = root / "training" / "label_02" / "0005.txt"
     lab.write_text("".join(ln for ln in lab.read_text().splitlines(keepends=True)
                            if not (ln.split()[1] == "10" and int(ln.split()[0]) > 3)))
