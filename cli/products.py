@@ -155,8 +155,8 @@ def fuse_eval(fit_runs, report_runs, write_calibration, ablations, make_mesh,
 @click.option("--reps", type=click.IntRange(1), default=5, show_default=True)
 def fuse_bench(run_dir, seq, tracklet, reps) -> None:
     """Time fuse + mesh of one tracklet, interleaved with a baseline on the same machine: 40
-    online steps of the shipped network at batch 1 (whose quiet-machine time is in
-    weights/README.md), so that a loaded machine shows in the ratio."""
+    online steps of the shipped network at batch 1, so that a loaded machine shows in both
+    and their ratio carries over; prints the CPU kind (AMX or not) and the load average."""
     from kittishape.research.fuse_bench import bench_fuse
 
     sds = seq_dirs_of((run_dir,), seq)
@@ -164,17 +164,15 @@ def fuse_bench(run_dir, seq, tracklet, reps) -> None:
         raise UserError(f"{run_dir} holds several sequences: pass --seq")
     r = bench_fuse(sds[0], tracklet, reps)
     click.echo(f"tracklet {r['tracklet']} ({r['outputs']} outputs), one thread each (Poisson, the "
-               "baseline's torch steps), "
-               f"median of {reps}, interleaved:")
+               f"baseline's torch steps), median of {reps}, interleaved; {r['cpu']} CPU, "
+               f"{r['cores']} cores, load average {r['load']:.1f}:")
     click.echo(f"  fuse {r['fuse_s']:.3f} s + mesh {r['mesh_s']:.3f} s = {r['total_s']:.3f} s "
-               f"per tracklet ({r['total_s'] / r['outputs'] * 40:.3f} s per 40 outputs)")
+               f"per tracklet ({r['per40_s']:.3f} s per 40 outputs)")
     click.echo(f"  baseline: 40 online network steps at batch 1: {r['net_s']:.3f} s "
-               f"({1e3 * r['net_s'] / 40:.1f} ms per step; weights/README.md: "
-               f"{r['net_ref_ms']:.1f} ms on a quiet machine, so this machine ran "
-               f"{r['load']:.2f}x slower)")
-    click.echo(f"  fuse + mesh / baseline: {r['ratio']:.2f}; on a quiet machine about "
-               f"{r['total_s'] / r['load'] / r['outputs'] * 40:.2f} s per 40 outputs "
-               "(the machine is shared: the ratio is the figure)")
+               f"({1e3 * r['net_s'] / 40:.1f} ms per step)")
+    click.echo(f"  fuse + mesh / baseline: {r['total_s'] / r['net_s']:.2f} per tracklet, "
+               f"{r['ratio']:.2f} per 40 outputs (the seconds are this machine's, as loaded as "
+               "it was; the ratio is the figure that carries over)")
 
 
 def register(group: click.Group) -> None:

@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from kittishape.neighbours.search import nn_sq_np
+from kittishape.neighbours.search import Cloud, nn_sq_clouds
 
 
 @dataclass(frozen=True)
@@ -58,6 +58,7 @@ class FuseConfig:
     use_observed: bool = True
     register: bool = True
     icp_iterations: int = 8
+    icp_points: int = 512  # a crop's ICP estimates from at most this many of its points
     icp_keep: float = 1.0  # the closest share of the pairs ICP uses (1: all)
     max_shift: float = 0.05  # a registration moving a crop farther ...
     max_yaw_deg: float = 5.0  # ... or turning it more is refused (ICP slid it elsewhere)
@@ -117,10 +118,15 @@ def fuse(frames: list[FrameInput], cfg: FuseConfig = FuseConfig()) -> FusedShape
         raise ValueError("fuse: no frames")
     rng = np.random.default_rng(cfg.seed)
     w = frame_weights(frames, cfg.weight_power)
-    cand, supported = _consensus([f.output for f in frames], w, cfg, rng)
+    outputs = [Cloud(f.output) for f in frames]
+    cand, supported, d2 = _consensus(outputs, w, cfg, rng)
     consensus = cand[supported]
     tree = cKDTree(consensus)
-    agreement = np.array([_cd_x1e4(f.output, consensus, tree) for f in frames])
+    # CD of each output to the consensus: the consensus → output half is the candidates' keys
+    cons = Cloud(consensus)
+    agreement = 1e4 * np.array([float(np.mean(nn_sq_clouds(o, cons)))
+                                + float(np.mean(d2[i][supported]))
+                                for i, o in enumerate(outputs)])
     placed_all: list[np.ndarray] = []
     near: list[np.ndarray] = []
     residual = np.full(len(frames), np.nan)
@@ -131,15 +137,18 @@ def fuse(frames: list[FrameInput], cfg: FuseConfig = FuseConfig()) -> FusedShape
         placed = np.zeros((0, 3))
         if cfg.use_observed and len(obs) >= 3:
             if cfg.register:
-                r, t = register_upright(obs, tree, cfg.icp_iterations, cfg.icp_keep)
+                sub = obs
+                if 0 < cfg.icp_points < len(obs):  # evenly through the crop's (scan) order
+                    sub = obs[np.arange(cfg.icp_points) * len(obs) // cfg.icp_points]
+                r, t = register_upright(sub, tree, cfg.icp_iterations, cfg.icp_keep)
                 shift = np.linalg.norm(obs.mean(0) @ r.T + t - obs.mean(0))
                 yaw = math.degrees(abs(math.atan2(r[1, 0], r[0, 0])))
                 if shift > cfg.max_shift or yaw > cfg.max_yaw_deg:
                     r, t = np.eye(3), np.zeros(3)
             placed = obs @ r.T + t
-            d = tree.query(placed)[0]
-            residual[i] = float(np.sqrt(np.mean(d * d)))
-            near.append(d <= cfg.obs_radius)
+            d2p = nn_sq_clouds(Cloud(placed), cons)
+            residual[i] = float(np.sqrt(np.mean(d2p)))
+            near.append(d2p <= cfg.obs_radius * cfg.obs_radius)
         else:
             near.append(np.zeros(0, bool))
         placed_all.append(placed)
@@ -153,7 +162,7 @@ def fuse(frames: list[FrameInput], cfg: FuseConfig = FuseConfig()) -> FusedShape
     mirrored = np.zeros((0, 3))
     if cfg.mirror and len(obs_all):
         m = obs_all * np.array([1.0, -1.0, 1.0])
-        mirrored = m[tree.query(m)[0] <= cfg.mirror_radius]
+        mirrored = m[nn_sq_clouds(Cloud(m), cons) <= cfg.mirror_radius * cfg.mirror_radius]
     observed = np.concatenate([obs_all, mirrored])
     pts = np.concatenate([observed, consensus])
     priority = np.concatenate([np.ones(len(observed), bool), np.zeros(len(consensus), bool)])
@@ -185,28 +194,25 @@ def _kept_observations(placed: list[np.ndarray], near: list[np.ndarray], cfg: Fu
     return pts[keep]
 
 
-def _cd_x1e4(a: np.ndarray, b: np.ndarray, b_tree: cKDTree) -> float:
-    da = b_tree.query(a)[0]
-    return 1e4 * (float(np.mean(da * da)) + float(np.mean(nn_sq_np(b, a))))
-
-
-def _consensus(outputs: list[np.ndarray], w: np.ndarray, cfg: FuseConfig,
-               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """(K, 3) candidates drawn from the outputs by weight, and (K,) whether they carry
-    ``support`` of it."""
+def _consensus(outputs: list[Cloud], w: np.ndarray, cfg: FuseConfig,
+               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(K, 3) candidates drawn from the outputs by weight, (K,) whether they carry ``support``
+    of it, and (F, K) each candidate's squared distance to each output's nearest point."""
     sizes = np.array([len(o) for o in outputs])
-    allp = np.concatenate(outputs).astype(np.float64)
+    allp = np.concatenate([o.points for o in outputs])
     p = np.repeat(w / np.maximum(sizes, 1), sizes)
     k = min(cfg.candidates, len(allp))
     cand = allp[rng.choice(len(allp), k, replace=False, p=p / p.sum())]
     r2 = cfg.radius * cfg.radius
+    cc = Cloud(cand)
+    d2 = np.stack([nn_sq_clouds(cc, o) for o in outputs])
     sup = np.zeros(k)
-    for wi, o in zip(w, outputs):
-        sup += wi * (nn_sq_np(cand, o) <= r2)
+    for wi, di in zip(w, d2):
+        sup += wi * (di <= r2)
     keep = sup >= cfg.support
     if keep.sum() < max(k // 10, 16):  # outputs that agree nowhere: keep the best-supported
         keep = sup >= np.quantile(sup, 0.5)
-    return cand, keep
+    return cand, keep, d2
 
 
 def register_upright(src: np.ndarray, tree: cKDTree, iterations: int = 8, keep: float = 0.8

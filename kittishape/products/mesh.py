@@ -112,7 +112,7 @@ def mesh_points(points: np.ndarray, cfg: MeshConfig = MeshConfig()) -> Mesh:
         _clean(m, cfg)
         v, t = np.asarray(m.vertices).copy(), np.asarray(m.triangles, np.int64).copy()
         closed = (closed_manifold(t) and bool(m.is_vertex_manifold())
-                  and not near_contact(v, t))
+                  and not self_intersecting(v, t))
         if best is None or closed:
             best = (v, t, closed, depth)
         if closed:
@@ -157,25 +157,75 @@ def closed_manifold(triangles: np.ndarray) -> bool:
     return bool((cnt == 2).all() and (dcnt == 1).all())
 
 
-def near_contact(vertices: np.ndarray, triangles: np.ndarray, gap: float = 5e-4) -> bool:
-    """Whether two vertices closer than ``gap`` share no face: two sheets of the surface
-    nearly touch there. Where a Poisson surface pinches, open3d's self-intersection test
-    finds the faces around such a pair (at gaps of 1e-6 to 1e-4 on the meshes' sequences, at
-    vertex spacings near 1e-2), so this finds what it finds, in a few milliseconds instead of
-    seconds."""
-    from scipy.spatial import cKDTree
-
+def self_intersecting(vertices: np.ndarray, triangles: np.ndarray) -> bool:
+    """Whether two faces that share no vertex cross: an edge of one passes through the other
+    (exact orientation signs, strictly: faces that only touch, as the slivers of a Poisson
+    surface at a grid corner can within rounding, do not count). open3d's
+    ``is_self_intersecting`` tests every pair of faces (seconds per mesh); here only the pairs
+    whose bounding boxes overlap (:func:`box_pairs`), and of those only the ones whose vertices
+    lie on both sides of each other's plane go on to the edge tests."""
     v = np.asarray(vertices, np.float64)
     t = np.asarray(triangles, np.int64)
-    pairs = cKDTree(v).query_pairs(gap, output_type="ndarray")
-    if not len(pairs):
+    if len(t) < 2:
         return False
-    n = len(v)
-    e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]], t[:, [1, 0]], t[:, [2, 1]],
-                        t[:, [0, 2]]])
-    # a pair of vertices of one face is an edge; any other close pair is a contact
-    linked = np.isin(pairs[:, 0] * n + pairs[:, 1], e[:, 0] * n + e[:, 1])
-    return bool((~linked).any())
+    p = v[t]  # (T, 3 corners, 3)
+    a, b = box_pairs(p.min(1), p.max(1))
+    apart = ~(t[a][:, :, None] == t[b][:, None, :]).any((1, 2))
+    a, b = a[apart], b[apart]
+    x, y = p[a], p[b]
+    sx = np.einsum("kj,kij->ki", np.cross(y[:, 1] - y[:, 0], y[:, 2] - y[:, 0]), x - y[:, None, 0])
+    sy = np.einsum("kj,kij->ki", np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]), y - x[:, None, 0])
+    both = (sx.min(1) < 0) & (sx.max(1) > 0) & (sy.min(1) < 0) & (sy.max(1) > 0)
+    x, y, sx, sy = x[both], y[both], sx[both], sy[both]
+    # two faces that cross meet in a segment whose ends lie on edges: some edge pierces a face
+    for e, f, s in ((x, y, sx), (y, x, sy)):
+        for i, j in ((0, 1), (1, 2), (2, 0)):
+            e0, d = e[:, i], e[:, j] - e[:, i]
+            o = np.stack([np.einsum("kj,kj->k", np.cross(d, f[:, m] - e0), f[:, n] - e0)
+                          for m, n in ((0, 1), (1, 2), (2, 0))], 1)
+            if ((s[:, i] * s[:, j] < 0) & ((o > 0).all(1) | (o < 0).all(1))).any():
+                return True
+    return False
+
+
+def box_pairs(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(K,) a and (K,) b: every pair of the (T, 3) boxes [lo, hi] that overlap, once each.
+
+    Each box is entered into the cells it covers of a grid (cell: twice the median box size),
+    pairs are made within a cell and kept in the one cell that holds the corner where both
+    boxes begin, so that a pair met in several cells counts once."""
+    lo = np.asarray(lo, np.float64)
+    hi = np.asarray(hi, np.float64)
+    cell = max(2.0 * float(np.median((hi - lo).max(1))), 1e-12)
+    c0 = np.floor((lo - lo.min(0)) / cell).astype(np.int64)
+    c1 = np.floor((hi - lo.min(0)) / cell).astype(np.int64)
+    n = c1 - c0 + 1
+    cnt = n.prod(1)
+    box = np.repeat(np.arange(len(lo)), cnt)
+    k = np.arange(len(box)) - np.repeat(np.cumsum(cnt) - cnt, cnt)  # the cell within the box
+    g = int(c1.max()) + 2
+    key = (((c0[box, 0] + k % n[box, 0]) * g + c0[box, 1] + (k // n[box, 0]) % n[box, 1]) * g
+           + c0[box, 2] + k // (n[box, 0] * n[box, 1]))
+    order = np.argsort(key, kind="stable")
+    key, box = key[order], box[order]
+    out_a, out_b = [], []
+    i = np.arange(len(key))
+    d = 1
+    while True:  # i: the entries whose cell holds d more entries after them
+        i = i[i + d < len(key)]
+        i = i[key[i + d] == key[i]]
+        if not len(i):
+            break
+        a, b = box[i], box[i + d]
+        m = np.maximum(c0[a], c0[b])
+        once = (m[:, 0] * g + m[:, 1]) * g + m[:, 2] == key[i]
+        out_a.append(a[once])
+        out_b.append(b[once])
+        d += 1
+    a = np.concatenate(out_a) if out_a else np.zeros(0, np.int64)
+    b = np.concatenate(out_b) if out_b else np.zeros(0, np.int64)
+    ok = ((lo[a] <= hi[b]) & (lo[b] <= hi[a])).all(1)
+    return a[ok], b[ok]
 
 
 def signed_volume(vertices: np.ndarray, triangles: np.ndarray) -> float:

@@ -66,6 +66,23 @@ def bf16_is_fast() -> bool:
     return matmul_peak(torch.bfloat16, n=256, reps=2) > matmul_peak(torch.float32, n=256, reps=2)
 
 
+def cpu_kind() -> str:
+    """This CPU's vector kind, read at run time: ``AMX``, ``AVX-512 (no AMX)``, ``AVX2 only``
+    or ``no AVX2`` (Linux's /proc/cpuinfo flags; elsewhere torch's own dispatch level).
+    Timings from machines of different kinds are not comparable."""
+    try:
+        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines()
+                     if line.startswith("flags")).split(":", 1)[1].split()
+    except (OSError, StopIteration):
+        cap = torch.backends.cpu.get_cpu_capability()
+        return {"AVX2": "AVX2 only", "AVX512": "AVX-512"}.get(cap, cap)
+    if "amx_tile" in flags:
+        return "AMX"
+    if "avx512f" in flags:
+        return "AVX-512 (no AMX)"
+    return "AVX2 only" if "avx2" in flags else "no AVX2"
+
+
 def fixed_input(n: int = 2048, steps: int = 3, distinct: tuple[int, ...] = (2048, 700, 300)
                 ) -> np.ndarray:
     """(steps, B, n, 3) float32: noisy samples of the visible faces of a car-sized box, moving a
