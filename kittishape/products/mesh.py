@@ -40,7 +40,7 @@ class MeshConfig:
     """Settings of :func:`mesh_points` (lengths in the shape's normalised units)."""
 
     depth: int = 6
-    scales: tuple[float, ...] = (1.3, 1.5)  # Poisson's box over the points' extent, in turn
+    scales: tuple[float, ...] = (1.4, 1.5)  # Poisson's box over the points' extent, in turn
     coarser: bool = True  # then depth - 1 (at each scale)
     normal_k: int = 24  # neighbours for each normal
     long_edge: float = 0.08
@@ -112,7 +112,7 @@ def mesh_points(points: np.ndarray, cfg: MeshConfig = MeshConfig()) -> Mesh:
         _clean(m, cfg)
         v, t = np.asarray(m.vertices).copy(), np.asarray(m.triangles, np.int64).copy()
         closed = (closed_manifold(t) and bool(m.is_vertex_manifold())
-                  and not self_intersecting(v, t))
+                  and not self_intersecting(v, t) and not touching(v, t))
         if best is None or closed:
             best = (v, t, closed, depth)
         if closed:
@@ -186,6 +186,33 @@ def self_intersecting(vertices: np.ndarray, triangles: np.ndarray) -> bool:
             if ((s[:, i] * s[:, j] < 0) & ((o > 0).all(1) | (o < 0).all(1))).any():
                 return True
     return False
+
+
+def touching(vertices: np.ndarray, triangles: np.ndarray, gap: float = 5e-4) -> bool:
+    """Whether the surface touches itself where two vertices closer than ``gap`` share no
+    edge: open3d's ``is_self_intersecting`` on the faces around such pairs. Where a Poisson
+    surface pinches (a wheel in its arch) it leaves slivers at a grid corner that meet another
+    face only within rounding, which :func:`self_intersecting` does not count and open3d's
+    test does; around the close pairs (a few dozen faces) it costs a millisecond, not the
+    seconds of the whole mesh."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(vertices, np.float64)
+    t = np.asarray(triangles, np.int64)
+    pairs = cKDTree(v).query_pairs(gap, output_type="ndarray")
+    if not len(pairs):
+        return False
+    n = len(v)
+    e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]], t[:, [1, 0]], t[:, [2, 1]],
+                        t[:, [0, 2]]])
+    near = pairs[~np.isin(pairs[:, 0] * n + pairs[:, 1], e[:, 0] * n + e[:, 1])]
+    if not len(near):
+        return False
+    around = np.isin(t, near.ravel()).any(1)
+    sub = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v),
+                                    o3d.utility.Vector3iVector(t[around].astype(np.int32)))
+    return bool(sub.is_self_intersecting())
 
 
 def box_pairs(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
