@@ -122,6 +122,44 @@ def test_an_open_cup_is_reported_not_watertight():
     assert closed_manifold(np.vstack([t, [[1, 3, 2]]]))
 
 
+def test_self_intersection_finds_crossing_faces_and_not_touching_or_separate_ones():
+    from kittishape.products.mesh import self_intersecting
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.2, 0.2, -0.5], [0.3, 0.2, 0.5],
+                  [0.2, 0.4, 0.5]], float)
+    t = np.array([[0, 1, 2], [3, 4, 5]])
+    assert self_intersecting(v, t)  # the second face pierces the first
+    apart = v.copy()
+    apart[3:, 2] += 1.0
+    assert not self_intersecting(apart, t)
+    touch = v.copy()
+    touch[3:, 2] += 0.5  # its lowest corner on the first face: touching, not crossing
+    assert not self_intersecting(touch, t)
+    # faces sharing a vertex are neighbours, never a crossing (open3d's rule too)
+    assert not self_intersecting(v, np.array([[0, 1, 2], [0, 4, 5]]))
+    # a sphere's Poisson mesh does not cross itself; the same mesh folded through itself does
+    rng = np.random.default_rng(3)
+    p = rng.normal(size=(4000, 3))
+    m = mesh_points(0.4 * p / np.linalg.norm(p, axis=1, keepdims=True))
+    assert not self_intersecting(m.vertices, m.triangles)
+    folded = m.vertices.copy()
+    folded[folded[:, 0] > 0.1, 0] -= 0.3
+    assert self_intersecting(folded, m.triangles)
+
+
+def test_box_pairs_are_every_overlapping_pair_once():
+    from kittishape.products.mesh import box_pairs
+
+    rng = np.random.default_rng(4)
+    lo = rng.random((300, 3))
+    hi = lo + rng.random((300, 3)) * rng.choice([0.01, 0.1, 0.4], (300, 1))
+    a, b = box_pairs(lo, hi)
+    over = ((lo[:, None] <= hi[None]) & (lo[None] <= hi[:, None])).all(2)
+    want = {(i, j) for i, j in np.argwhere(np.triu(over, 1)).tolist()}
+    got = [tuple(sorted(x)) for x in zip(a.tolist(), b.tolist())]
+    assert len(got) == len(set(got)) and set(got) == want
+
+
 # ---------------------------------------------------------------------------------- quality
 def test_quality_ranks_a_shifted_output_below_the_right_ones():
     from kittishape.products.quality import (

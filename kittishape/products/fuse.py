@@ -20,9 +20,10 @@ unit, so frame f's points are scaled by d_f / D. In that frame :func:`fuse` does
    and no agreed point within ``radius`` (a side that only some frames saw, and completed,
    is still the car);
 3. **registration of the crops**: each frame's placed crop is ICP'd (about z: yaw and shift)
-   onto the consensus, a correction beyond ``max_shift`` / ``max_yaw_deg`` refused (the
-   refined box is already close: a larger one is ICP sliding the crop onto another part of
-   the car); its residual (RMS distance after) is kept per frame. A crop point is
+   onto the consensus (estimated from at most ``icp_points`` of its points, evenly through
+   the crop, and applied to all), a correction beyond ``max_shift`` / ``max_yaw_deg``
+   refused (the refined box is already close: a larger one is ICP sliding the crop onto
+   another part of the car); its residual (RMS distance after) is kept per frame. A crop point is
    kept if it lies within ``obs_radius`` of the consensus or if the crops of ``obs_frames``
    other frames saw it too (surface the outputs missed); the rest are outliers;
 4. **mirror symmetry** about the x–z plane (a car's long axis): the registered crops mirrored

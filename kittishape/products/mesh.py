@@ -6,22 +6,26 @@
 2. **Poisson** at ``depth`` (an octree of 2^depth cells over ``scale`` × the points'
    extent). Its surface is a level set of an indicator function, closed by construction, but
    where two sheets nearly touch (a wheel in its arch) open3d's triangulation can pinch them
-   into edges of four faces, which are not manifold: at depth 6 over 1.1 × the extent (the
-   finest grid of the three) 55% of the procedural sequences' meshes were closed, over 1.3 ×
-   83%, over 1.5 × 93%, and at depth 5 all (coarser grids: fewer pinches, a smoother and less
-   accurate surface). So the mesh is made over 1.3 ×, tested, made again over 1.5 × if
-   pinched, then at depth − 1 over each, and the first watertight one is kept
-   (``attempts``; if none is, the first);
+   into edges of four faces, which are not manifold, or into faces that cross or touch:
+   finer grids (smaller scales) pinch more, coarser ones give a smoother, less accurate
+   surface. So the mesh is made over 1.4 ×, tested, made again over 1.5 × if pinched, then at
+   depth − 1 over each, and the first watertight one is kept (``attempts``; if none is, the
+   first). On the validation meshes' sequences 95% of the meshes come from depth 6 and a
+   mesh takes 1.2 Poisson runs on average (docs/history.md);
 3. **cleaning**: connected components below ``min_component`` of the faces (floating pieces)
    and triangles with an edge longer than ``long_edge`` (slivers across a gap) are removed,
    then degenerate and duplicated faces. On a Poisson surface of a whole car neither usually
    finds anything; where it does the mesh is open, and the test below says so;
 4. **orientation**: faces counter-clockwise seen from outside (the enclosed volume positive).
 
-``watertight`` is tested, not assumed: every edge in exactly two faces, in opposite directions
-(a closed, consistently oriented surface), and every vertex manifold. open3d's own
-``is_watertight`` also rejects self-intersections; that test costs seconds per mesh, so the
-evaluation (:mod:`kittishape.research.fuse_eval`) runs it and :func:`mesh_points` does not.
+``watertight`` is tested, not assumed, as open3d's ``is_watertight`` tests it (edge- and
+vertex-manifold, no self-intersection) and with the orientation too: every edge in exactly two
+faces, in opposite directions; every vertex manifold; no two faces that share no vertex cross
+(:func:`self_intersecting`: exact orientation signs on the pairs whose bounding boxes overlap,
+tens of milliseconds where open3d's test of every pair takes a second); and no surface that
+touches itself where two vertices nearly meet (:func:`touching`: open3d's own test on the faces
+around those vertices, for the slivers that meet only within rounding). The evaluation
+(:mod:`kittishape.research.fuse_eval`) still runs open3d's test on the whole mesh.
 
 Ball pivoting, the other method the issue names, interpolates the points and leaves holes
 where they are sparse (the fused density varies by side), so it is rarely watertight; Poisson
