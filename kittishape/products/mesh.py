@@ -6,22 +6,26 @@
 2. **Poisson** at ``depth`` (an octree of 2^depth cells over ``scale`` × the points'
    extent). Its surface is a level set of an indicator function, closed by construction, but
    where two sheets nearly touch (a wheel in its arch) open3d's triangulation can pinch them
-   into edges of four faces, which are not manifold: at depth 6 over 1.1 × the extent (the
-   finest grid of the three) 55% of the procedural sequences' meshes were closed, over 1.3 ×
-   83%, over 1.5 × 93%, and at depth 5 all (coarser grids: fewer pinches, a smoother and less
-   accurate surface). So the mesh is made over 1.3 ×, tested, made again over 1.5 × if
-   pinched, then at depth − 1 over each, and the first watertight one is kept
-   (``attempts``; if none is, the first);
+   into edges of four faces, which are not manifold, or into faces that cross or touch:
+   finer grids (smaller scales) pinch more, coarser ones give a smoother, less accurate
+   surface. So the mesh is made over 1.4 ×, tested, made again over 1.5 × if pinched, then at
+   depth − 1 over each, and the first watertight one is kept (``attempts``; if none is, the
+   first). On the validation meshes' sequences 95% of the meshes come from depth 6 and a
+   mesh takes 1.2 Poisson runs on average (docs/history.md);
 3. **cleaning**: connected components below ``min_component`` of the faces (floating pieces)
    and triangles with an edge longer than ``long_edge`` (slivers across a gap) are removed,
    then degenerate and duplicated faces. On a Poisson surface of a whole car neither usually
    finds anything; where it does the mesh is open, and the test below says so;
 4. **orientation**: faces counter-clockwise seen from outside (the enclosed volume positive).
 
-``watertight`` is tested, not assumed: every edge in exactly two faces, in opposite directions
-(a closed, consistently oriented surface), and every vertex manifold. open3d's own
-``is_watertight`` also rejects self-intersections; that test costs seconds per mesh, so the
-evaluation (:mod:`kittishape.research.fuse_eval`) runs it and :func:`mesh_points` does not.
+``watertight`` is tested, not assumed, as open3d's ``is_watertight`` tests it (edge- and
+vertex-manifold, no self-intersection) and with the orientation too: every edge in exactly two
+faces, in opposite directions; every vertex manifold; no two faces that share no vertex cross
+(:func:`self_intersecting`: exact orientation signs on the pairs whose bounding boxes overlap,
+tens of milliseconds where open3d's test of every pair takes a second); and no surface that
+touches itself where two vertices nearly meet (:func:`touching`: open3d's own test on the faces
+around those vertices, for the slivers that meet only within rounding). The evaluation
+(:mod:`kittishape.research.fuse_eval`) still runs open3d's test on the whole mesh.
 
 Ball pivoting, the other method the issue names, interpolates the points and leaves holes
 where they are sparse (the fused density varies by side), so it is rarely watertight; Poisson
@@ -40,7 +44,7 @@ class MeshConfig:
     """Settings of :func:`mesh_points` (lengths in the shape's normalised units)."""
 
     depth: int = 6
-    scales: tuple[float, ...] = (1.3, 1.5)  # Poisson's box over the points' extent, in turn
+    scales: tuple[float, ...] = (1.4, 1.5)  # Poisson's box over the points' extent, in turn
     coarser: bool = True  # then depth - 1 (at each scale)
     normal_k: int = 24  # neighbours for each normal
     long_edge: float = 0.08
@@ -112,7 +116,7 @@ def mesh_points(points: np.ndarray, cfg: MeshConfig = MeshConfig()) -> Mesh:
         _clean(m, cfg)
         v, t = np.asarray(m.vertices).copy(), np.asarray(m.triangles, np.int64).copy()
         closed = (closed_manifold(t) and bool(m.is_vertex_manifold())
-                  and not near_contact(v, t))
+                  and not self_intersecting(v, t) and not touching(v, t))
         if best is None or closed:
             best = (v, t, closed, depth)
         if closed:
@@ -157,12 +161,45 @@ def closed_manifold(triangles: np.ndarray) -> bool:
     return bool((cnt == 2).all() and (dcnt == 1).all())
 
 
-def near_contact(vertices: np.ndarray, triangles: np.ndarray, gap: float = 5e-4) -> bool:
-    """Whether two vertices closer than ``gap`` share no face: two sheets of the surface
-    nearly touch there. Where a Poisson surface pinches, open3d's self-intersection test
-    finds the faces around such a pair (at gaps of 1e-6 to 1e-4 on the meshes' sequences, at
-    vertex spacings near 1e-2), so this finds what it finds, in a few milliseconds instead of
-    seconds."""
+def self_intersecting(vertices: np.ndarray, triangles: np.ndarray) -> bool:
+    """Whether two faces that share no vertex cross: an edge of one passes through the other
+    (exact orientation signs, strictly: faces that only touch, as the slivers of a Poisson
+    surface at a grid corner can within rounding, do not count). open3d's
+    ``is_self_intersecting`` tests every pair of faces (seconds per mesh); here only the pairs
+    whose bounding boxes overlap (:func:`box_pairs`), and of those only the ones whose vertices
+    lie on both sides of each other's plane go on to the edge tests."""
+    v = np.asarray(vertices, np.float64)
+    t = np.asarray(triangles, np.int64)
+    if len(t) < 2:
+        return False
+    p = v[t]  # (T, 3 corners, 3)
+    a, b = box_pairs(p.min(1), p.max(1))
+    apart = ~(t[a][:, :, None] == t[b][:, None, :]).any((1, 2))
+    a, b = a[apart], b[apart]
+    x, y = p[a], p[b]
+    sx = np.einsum("kj,kij->ki", np.cross(y[:, 1] - y[:, 0], y[:, 2] - y[:, 0]), x - y[:, None, 0])
+    sy = np.einsum("kj,kij->ki", np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]), y - x[:, None, 0])
+    both = (sx.min(1) < 0) & (sx.max(1) > 0) & (sy.min(1) < 0) & (sy.max(1) > 0)
+    x, y, sx, sy = x[both], y[both], sx[both], sy[both]
+    # two faces that cross meet in a segment whose ends lie on edges: some edge pierces a face
+    for e, f, s in ((x, y, sx), (y, x, sy)):
+        for i, j in ((0, 1), (1, 2), (2, 0)):
+            e0, d = e[:, i], e[:, j] - e[:, i]
+            o = np.stack([np.einsum("kj,kj->k", np.cross(d, f[:, m] - e0), f[:, n] - e0)
+                          for m, n in ((0, 1), (1, 2), (2, 0))], 1)
+            if ((s[:, i] * s[:, j] < 0) & ((o > 0).all(1) | (o < 0).all(1))).any():
+                return True
+    return False
+
+
+def touching(vertices: np.ndarray, triangles: np.ndarray, gap: float = 5e-4) -> bool:
+    """Whether the surface touches itself where two vertices closer than ``gap`` share no
+    edge: open3d's ``is_self_intersecting`` on the faces around such pairs. Where a Poisson
+    surface pinches (a wheel in its arch) it leaves slivers at a grid corner that meet another
+    face only within rounding, which :func:`self_intersecting` does not count and open3d's
+    test does; around the close pairs (a few dozen faces) it costs a millisecond, not the
+    seconds of the whole mesh."""
+    import open3d as o3d
     from scipy.spatial import cKDTree
 
     v = np.asarray(vertices, np.float64)
@@ -173,9 +210,53 @@ def near_contact(vertices: np.ndarray, triangles: np.ndarray, gap: float = 5e-4)
     n = len(v)
     e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]], t[:, [1, 0]], t[:, [2, 1]],
                         t[:, [0, 2]]])
-    # a pair of vertices of one face is an edge; any other close pair is a contact
-    linked = np.isin(pairs[:, 0] * n + pairs[:, 1], e[:, 0] * n + e[:, 1])
-    return bool((~linked).any())
+    near = pairs[~np.isin(pairs[:, 0] * n + pairs[:, 1], e[:, 0] * n + e[:, 1])]
+    if not len(near):
+        return False
+    around = np.isin(t, near.ravel()).any(1)
+    sub = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v),
+                                    o3d.utility.Vector3iVector(t[around].astype(np.int32)))
+    return bool(sub.is_self_intersecting())
+
+
+def box_pairs(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(K,) a and (K,) b: every pair of the (T, 3) boxes [lo, hi] that overlap, once each.
+
+    Each box is entered into the cells it covers of a grid (cell: twice the median box size),
+    pairs are made within a cell and kept in the one cell that holds the corner where both
+    boxes begin, so that a pair met in several cells counts once."""
+    lo = np.asarray(lo, np.float64)
+    hi = np.asarray(hi, np.float64)
+    cell = max(2.0 * float(np.median((hi - lo).max(1))), 1e-12)
+    c0 = np.floor((lo - lo.min(0)) / cell).astype(np.int64)
+    c1 = np.floor((hi - lo.min(0)) / cell).astype(np.int64)
+    n = c1 - c0 + 1
+    cnt = n.prod(1)
+    box = np.repeat(np.arange(len(lo)), cnt)
+    k = np.arange(len(box)) - np.repeat(np.cumsum(cnt) - cnt, cnt)  # the cell within the box
+    g = int(c1.max()) + 2
+    key = (((c0[box, 0] + k % n[box, 0]) * g + c0[box, 1] + (k // n[box, 0]) % n[box, 1]) * g
+           + c0[box, 2] + k // (n[box, 0] * n[box, 1]))
+    order = np.argsort(key, kind="stable")
+    key, box = key[order], box[order]
+    out_a, out_b = [], []
+    i = np.arange(len(key))
+    d = 1
+    while True:  # i: the entries whose cell holds d more entries after them
+        i = i[i + d < len(key)]
+        i = i[key[i + d] == key[i]]
+        if not len(i):
+            break
+        a, b = box[i], box[i + d]
+        m = np.maximum(c0[a], c0[b])
+        once = (m[:, 0] * g + m[:, 1]) * g + m[:, 2] == key[i]
+        out_a.append(a[once])
+        out_b.append(b[once])
+        d += 1
+    a = np.concatenate(out_a) if out_a else np.zeros(0, np.int64)
+    b = np.concatenate(out_b) if out_b else np.zeros(0, np.int64)
+    ok = ((lo[a] <= hi[b]) & (lo[b] <= hi[a])).all(1)
+    return a[ok], b[ok]
 
 
 def signed_volume(vertices: np.ndarray, triangles: np.ndarray) -> float:
