@@ -647,22 +647,32 @@ def test_killed_then_rerun_is_byte_identical(kill_root, tmp_path, sig):
     args = ["complete", "--seq", 5, "--root", kill_root, "--tracks", "gt", "-q"]
     res = run(*args, "--out", tmp_path / "ref")
     assert res.exit_code == 0, res.output
-    out = tmp_path / "o"
-    seq = out / "0005"
-    proc = subprocess.Popen(spawn_args(*args, "--out", out), cwd=REPO, start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
-        t0 = time.monotonic()
-        while proc.poll() is None and time.monotonic() - t0 < 240 and not (
-                seq / "0010" / "track.json").is_file():
-            time.sleep(0.002)
-        assert proc.poll() is None, "the run ended before it could be interrupted"
-        proc.send_signal(sig)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
+    for attempt in range(3):
+        out = tmp_path / f"o{attempt}"
+        seq = out / "0005"
+        proc = subprocess.Popen(spawn_args(*args, "--out", out), cwd=REPO,
+                                start_new_session=True, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE, text=True)
+        try:
+            t0 = time.monotonic()
+            while proc.poll() is None and time.monotonic() - t0 < 240 and not (
+                    seq / "0010" / "track.json").is_file():
+                time.sleep(0.002)
+            assert proc.poll() is None, "the run ended before it could be interrupted"
+            # the writer is at most two frames behind the stream: with frame 40 of 11 not
+            # written yet, 11 cannot finish before the signal lands (a loaded machine can
+            # starve the figure thread that writes 10's track.json until later: try again)
+            if (seq / "0011" / "000040.ply").is_file():
+                continue
+            proc.send_signal(sig)
+            _, err = proc.communicate(timeout=60)
+            break
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.communicate()
+    else:
+        pytest.fail("in three runs the stream passed frame 40 before track 10 was written")
     assert not (seq / "0011" / "track.json").is_file()  # stopped mid-way
     if sig == signal.SIGINT:
         assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err
