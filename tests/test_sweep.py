@@ -641,6 +641,27 @@ def kill_root(tiny_calib, tmp_path) -> Path:
     return root
 
 
+def shell_signals(argv: list[str]) -> list[str]:
+    """``spawn_args``' command with the signals a shell gives a program: nothing blocked,
+    Ctrl-C as KeyboardInterrupt, SIGTERM fatal. A child inherits ignored and blocked signals,
+    and pytest's process (with the threads and libraries earlier tests left in it) is no
+    shell."""
+    prologue = ("import signal; signal.pthread_sigmask(signal.SIG_SETMASK, []); "
+                "signal.signal(signal.SIGINT, signal.default_int_handler); "
+                "signal.signal(signal.SIGTERM, signal.SIG_DFL); ")
+    assert argv[1] == "-c"
+    return [argv[0], "-c", prologue + argv[2], *argv[3:]]
+
+
+def _signal_masks(pid: int) -> str:
+    """The child's blocked and ignored signal masks (for a failure's message)."""
+    try:
+        lines = Path(f"/proc/{pid}/status").read_text().splitlines()
+    except OSError:
+        return "no /proc status"
+    return " ".join(ln for ln in lines if ln.startswith(("SigBlk", "SigIgn")))
+
+
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT])
 def test_killed_then_rerun_is_byte_identical(kill_root, tmp_path, sig):
     """The shipped network: the resumed track 11 must take the batch row it had beside 10."""
@@ -650,7 +671,7 @@ def test_killed_then_rerun_is_byte_identical(kill_root, tmp_path, sig):
     for attempt in range(3):
         out = tmp_path / f"o{attempt}"
         seq = out / "0005"
-        proc = subprocess.Popen(spawn_args(*args, "--out", out), cwd=REPO,
+        proc = subprocess.Popen(shell_signals(spawn_args(*args, "--out", out)), cwd=REPO,
                                 start_new_session=True, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.PIPE, text=True)
         try:
@@ -664,6 +685,7 @@ def test_killed_then_rerun_is_byte_identical(kill_root, tmp_path, sig):
             # starve the figure thread that writes 10's track.json until later: try again)
             if (seq / "0011" / "000040.ply").is_file():
                 continue
+            masks = _signal_masks(proc.pid)
             proc.send_signal(sig)
             _, err = proc.communicate(timeout=60)
             break
@@ -673,7 +695,7 @@ def test_killed_then_rerun_is_byte_identical(kill_root, tmp_path, sig):
                 proc.communicate()
     else:
         pytest.fail("in three runs the stream passed frame 40 before track 10 was written")
-    assert not (seq / "0011" / "track.json").is_file()  # stopped mid-way
+    assert not (seq / "0011" / "track.json").is_file(), masks  # stopped mid-way
     if sig == signal.SIGINT:
         assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err
     res = run(*args, "--out", out)
