@@ -10,6 +10,10 @@ timeout, the Dask ones against a fake TCP server on 127.0.0.1) or "nothing silen
 relative paths, settings that change outputs). Disk-full and read-only cases run in a private
 mount namespace (``unshare -rm``) with a small tmpfs or a read-only bind mount, and skip where
 the system allows none.
+
+One file, over the usual length, on purpose: it is the issue's table, case by case, and the
+cases share the spawning, snapshot and namespace helpers at its top, which no other module
+needs.
 """
 
 from __future__ import annotations
