@@ -255,13 +255,13 @@ class SimCarsDataset(torch.utils.data.Dataset):
         frames = range(start, start + self.n_frames)
         views = [self.view(item, kind, v) for v in frames]
         model = pick_model(self.error, rng) if self.disturb else "none"
+        paper_crop = self.paper_crop and kind == "lidar"  # depth views have no context
         context = None
-        if kind == "lidar" and self.disturb and (model != "paper" or self.paper_crop):
+        if kind == "lidar" and self.disturb and (model != "paper" or paper_crop):
             context = [self.context(item, v) for v in frames]
         return observe(views, self.gt(item), self.dims(item), model, rng, self.n_points,
                        crop=CropSpec() if self.disturb else None, n_input=self.n_input,
-                       noise=self.noise, context=context,
-                       paper_crop=self.paper_crop and kind == "lidar")
+                       noise=self.noise, context=context, paper_crop=paper_crop)
 
     def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
         ob = self.observation(item)

@@ -109,9 +109,9 @@ def observe(views: list[np.ndarray], gt: np.ndarray, dims: tuple[float, float, f
     Args:
         gt: (M, 3) true shape, true normalised frame. dims: true (l, w, h), metres.
         model: ``none``, ``kitti`` or ``paper``.
-        crop: cut each view by its tracker box as the pipeline does (``none``/``kitti`` only;
-            the paper's protocol feeds whole views). A crop left with fewer than
-            ``min_points`` points keeps the whole view.
+        crop: cut each view by its tracker box as the pipeline does (``none``/``kitti``; the
+            paper's protocol feeds whole views unless ``paper_crop``). A crop left with fewer
+            than ``min_points`` points keeps the whole view.
         n_input: keep at most this many distinct points per view before lifting (Table IX).
         distance: the car's range in metres for the ``kitti`` centre error (default: drawn
             uniform in [10, 45] m per car, where KITTI's tracked cars mostly are).
