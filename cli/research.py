@@ -40,10 +40,25 @@ def _csv_choice(allowed, variants: tuple[str, ...] = ()):
     return parse
 
 
+def _widths(text: str | None, name: str) -> tuple[int, ...] | None:
+    """"64,128,256" → (64, 128, 256); None stays None."""
+    if text is None:
+        return None
+    try:
+        out = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        out = ()
+    if not out or min(out) < 1:
+        raise click.BadParameter(f"expected positive integers separated by commas, got {text!r}",
+                                 param_hint=name)
+    return out
+
+
 @click.command()
-@click.option("--stage", type=click.IntRange(1, 3), required=True,
-              help="1: alignment + completion; 2: refinement (stage 1 frozen); 3: whole "
-                   "pipeline on multi-frame sequences (--frames).")
+@click.option("--stage", type=click.IntRange(0, 3), required=True,
+              help="0: the alignment T-Nets alone (the rest frozen); 1: alignment + "
+                   "completion; 2: refinement (stage 1 frozen); 3: whole pipeline on "
+                   "multi-frame sequences (--frames).")
 @click.option("--data", type=click.Path(path_type=Path), default=Path("data_cache/simcars"),
               show_default=True, help="Dataset from kittishape make-data.")
 @click.option("--run", "run_dir", type=click.Path(path_type=Path), default=Path("runs/train"),
@@ -80,10 +95,16 @@ def _csv_choice(allowed, variants: tuple[str, ...] = ()):
               help="Under the paper's disturbance, cut each lidar view and the road and "
               "neighbours around it by the true box first (as a real label box's crop is); "
               "default: the whole clean view. Needs data from sim-v3 on.")
+@click.option("--tnet-widths", default=None, metavar="W,W,W",
+              help="New alignment T-Nets with these point-MLP widths (every other tensor "
+              "from --init; train them with --stage 0 first).")
+@click.option("--tnet-fc", default=None, metavar="F,F",
+              help="The new alignment T-Nets' FC widths (with --tnet-widths).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--quiet", "-q", is_flag=True)
 def train(stage, data, run_dir, steps, batch_size, lr, preset, kind, error, frames, precision,
-          init, device, until, rot_weight, box_slack, paper_crop, seed, quiet) -> None:
+          init, device, until, rot_weight, box_slack, paper_crop, tnet_widths, tnet_fc, seed,
+          quiet) -> None:
     """Train one stage of the temporal completion network (resumes from RUN/stageK.ckpt)."""
     from kittishape.research.train import LossWeights, TrainConfig, stage_init
     from kittishape.research.train import train as run_train
@@ -94,7 +115,9 @@ def train(stage, data, run_dir, steps, batch_size, lr, preset, kind, error, fram
                                 batch_size=batch_size, lr=lr, preset=preset, kind=kind,
                                 error=error, frames=frames, precision=precision, seed=seed,
                                 init=str(init) if init else None, device=device,
-                                until=until, box_slack=slack, paper_crop=paper_crop),
+                                until=until, box_slack=slack, paper_crop=paper_crop,
+                                tnet_widths=_widths(tnet_widths, "--tnet-widths"),
+                                align_fc=_widths(tnet_fc, "--tnet-fc")),
                     LossWeights(rot=rot_weight), quiet=quiet)
     click.echo(f"stage {stage} weights -> {out}")
 

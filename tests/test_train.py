@@ -123,3 +123,59 @@ def test_training_resumes_exactly(tmp_path):
     for step in (3, 4):
         assert b[step] == pytest.approx(a[step], rel=1e-6)
     assert a[4] != a[3]  # the steps see different batches
+
+
+def test_stage0_trains_only_new_wider_tnets(tmp_path):
+    """Stage 0 with new T-Net widths: the T-Nets are the new shape and learn, every other
+    tensor is the init's, bit for bit."""
+    import torch
+
+    from kittishape.datasets.simcars import write_split
+    from kittishape.model.io import load_weights
+    from kittishape.research.train import TrainConfig, train
+
+    data = tmp_path / "data"
+    write_split(data, "train", 2)
+    base = dict(data=str(data), batch_size=2, preset="tiny", ckpt_every=10, log_every=1,
+                precision="fp32", device="cpu", error="paper", lr=3e-3)
+    init = train(TrainConfig(run=str(tmp_path / "s1"), stage=1, steps=1, **base), quiet=True)
+    out = train(TrainConfig(run=str(tmp_path / "s0"), stage=0, steps=3, init=str(init),
+                            tnet_widths=(16, 32, 48), align_fc=(24,), **base), quiet=True)
+    a, _ = load_weights(init)
+    b, _ = load_weights(out)
+    assert b.cfg.tnet_widths == (16, 32, 48) and b.cfg.align_fc == (24,)
+    assert b.cfg.tnet_fc == a.cfg.tnet_fc  # the feature T-Nets keep theirs
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sb["encoder.tnets.0.fc.0.weight"].shape[0] == 24
+    head = sb["encoder.tnets.0.head.weight"]
+    assert head.abs().sum() > 0  # the new heads start at zero: they learned
+    for k, v in sb.items():
+        if not k.startswith("encoder.tnets."):
+            assert torch.equal(sa[k], v), k
+
+
+def test_stage0_loss_is_stage1s_alignment_terms(tmp_path):
+    """The alignment-only forward of stage 0 gives exactly the alignment terms the whole
+    network's forward gives stage 1."""
+    import torch
+
+    from kittishape.datasets.simcars import SimCarsDataset, write_split
+    from kittishape.model.config import PRESETS
+    from kittishape.model.network import TemporalCompletionNet
+    from kittishape.research.train import LossWeights, align_losses, frame_losses
+
+    write_split(tmp_path, "train", 2)
+    ds = SimCarsDataset(tmp_path, "train", n_frames=1, n_points=128, error="paper")
+    batch = {k: torch.stack([ds[i][k] for i in range(2)]) for k in ds[0]}
+    torch.manual_seed(0)
+    net = TemporalCompletionNet(PRESETS["tiny"])
+    with torch.no_grad():  # away from the identity start, so the terms are not trivial
+        for p in net.encoder.tnets.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+        full = frame_losses(net(batch["partial"][:, 0], refine=False, box=batch["box"][:, 0]),
+                            batch, 0, LossWeights(), 1)
+        alone = align_losses(net, batch, LossWeights())
+    assert set(alone) == {"emd", "huber", "rot"}
+    for k, v in alone.items():
+        assert float(v) > 0
+        torch.testing.assert_close(v, full[k], rtol=1e-6, atol=1e-8)

@@ -12,7 +12,7 @@ class ModelConfig:
     n_points: int = 2048  # input points N (resolutions N, N/2, N/4)
     n_resolutions: int = 3
     tnet_widths: tuple[int, ...] = (64, 128, 256)  # alignment T-Net point MLP
-    tnet_fc: tuple[int, ...] = (128, 64)
+    tnet_fc: tuple[int, ...] = (128, 64)  # FC widths of the feature T-Nets (and alignment's)
     enc_widths1: tuple[int, ...] = (64, 128)  # encoder MLP before the feature T-Net
     ftnet_widths: tuple[int, ...] = (64, 128, 256)
     enc_widths2: tuple[int, ...] = (256, 512)  # after [point feature, global feature]
@@ -31,6 +31,7 @@ class ModelConfig:
     graph_k: int = 8
     gcn_widths: tuple[int, ...] = (64, 64, 64)
     max_offset: float = 0.05  # GCN displacement bound (normalised units)
+    align_fc: tuple[int, ...] | None = None  # the alignment T-Nets' FC widths (None: tnet_fc)
     box_input: bool = False  # the tracker box's l, w, h / diagonal join the shape code
     extra: dict = field(default_factory=dict)
 

@@ -62,33 +62,43 @@ class MultiResolutionEncoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.align_iters = 1
-        self.tnets = nn.ModuleList(AlignTNet(cfg.tnet_widths, cfg.tnet_fc)
+        self.tnets = nn.ModuleList(AlignTNet(cfg.tnet_widths, cfg.align_fc or cfg.tnet_fc)
                                    for _ in range(cfg.n_resolutions))
         self.encoders = nn.ModuleList(ResolutionEncoder(cfg) for _ in range(cfg.n_resolutions))
         c = cfg.enc_widths2[-1] * cfg.n_resolutions + (3 if cfg.box_input else 0)
         self.reduce = PointMLP((c, cfg.code_dim, cfg.code_dim), last_act=False)
 
-    def forward(self, points: torch.Tensor, box: torch.Tensor | None = None) -> EncoderOutput:
-        """points (B, N, 3), disturbed input in the tracker's normalised frame; box (B, 3) the
-        tracker box's l, w, h / diagonal (used when ``cfg.box_input``)."""
+    def align(self, points: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor],
+                                                   list[torch.Tensor], list[torch.Tensor],
+                                                   torch.Tensor]:
+        """The alignment alone: per resolution the indices into the input (B, N_i), R_i
+        (B, 3, 3), T_i (B, 3) and P_align^i (B, N_i, 3) (float32), and the FPS order (B, K)."""
         b, n, _ = points.shape
         # nested FPS N → N/2 → N/4 equals prefixes of one FPS order (see ops.fps)
         order = self.fps_order(points)
         idx = [torch.arange(n, device=points.device).expand(b, n)]
         idx += [order[:, : n >> i] for i in range(1, self.cfg.n_resolutions)]
         clouds = [points] + [gather_points(points, i) for i in idx[1:]]
-        rots, transs, aligned, fts, codes = [], [], [], [], []
-        for cloud, tnet, enc in zip(clouds, self.tnets, self.encoders):
+        rots, transs, aligned = [], [], []
+        for cloud, tnet in zip(clouds, self.tnets):
             r, t = tnet(cloud)
             a = cloud.float() @ r.transpose(1, 2) + t[:, None]
             for _ in range(self.align_iters - 1):
                 r2, t2 = tnet(a.to(points.dtype))
                 r, t = r2 @ r, (r2 @ t[:, :, None])[:, :, 0] + t2
                 a = cloud.float() @ r.transpose(1, 2) + t[:, None]
-            code, m = enc(a.to(points.dtype))
             rots.append(r)
             transs.append(t)
             aligned.append(a)
+        return idx, rots, transs, aligned, order
+
+    def forward(self, points: torch.Tensor, box: torch.Tensor | None = None) -> EncoderOutput:
+        """points (B, N, 3), disturbed input in the tracker's normalised frame; box (B, 3) the
+        tracker box's l, w, h / diagonal (used when ``cfg.box_input``)."""
+        idx, rots, transs, aligned, order = self.align(points)
+        fts, codes = [], []
+        for a, enc in zip(aligned, self.encoders):
+            code, m = enc(a.to(points.dtype))
             fts.append(m)
             codes.append(code)
         if self.cfg.box_input:

@@ -1,5 +1,8 @@
 """Three-stage training of the temporal completion network (the paper's schedule).
 
+0. ``stage 0`` (ours, optional): the alignment T-Nets alone on single frames, every other
+   tensor frozen; the stage-1 terms on the alignment, α·L_emd + L_huber + the rotation loss.
+   With ``tnet_widths`` / ``align_fc`` it fits new, wider T-Nets into trained weights.
 1. ``stage 1``: alignment + completion (T-Nets, encoders, GRU, decoder) on single frames;
    loss α·L_emd + L_huber + β·CD(P_r, gt) + λ_f·‖I − AAᵀ‖².
 2. ``stage 2``: the refinement network on single frames, stage 1 frozen; β·CD(P_f, gt) + γ·L_lap.
@@ -17,7 +20,7 @@ import csv
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -71,12 +74,60 @@ class TrainConfig:
     until: int | None = None  # stop (checkpointed) after this step; the schedule spans `steps`
     box_slack: tuple[float, float, float] = (0.0, 0.0, 0.0)  # KITTI-like boxes looser than cars
     paper_crop: bool = False  # ±20° lidar views cut by the true box with their clutter
+    # new alignment T-Nets of these widths (point MLP, FC), every other tensor from ``init``
+    tnet_widths: tuple[int, ...] | None = None
+    align_fc: tuple[int, ...] | None = None
 
     @property
     def n_frames(self) -> int:
+        if self.stage == 0:  # the alignment is per frame
+            return 1
         if self.frames is not None:
             return self.frames
         return 5 if self.stage == 3 else 1
+
+
+ALIGN_PREFIX = "encoder.tnets."  # the alignment T-Nets' tensors (stage 0 trains only these)
+
+
+def build_network(cfg: TrainConfig, dev: torch.device) -> TemporalCompletionNet:
+    """The network a stage starts from: ``cfg.init`` (or a fresh ``cfg.preset``), with new
+    alignment T-Nets where ``cfg.tnet_widths`` / ``cfg.align_fc`` change their widths."""
+    new_tnets = {k: v for k, v in (("tnet_widths", cfg.tnet_widths), ("align_fc", cfg.align_fc))
+                 if v is not None}
+    if cfg.init:
+        from kittishape.model.io import load_weights
+
+        net, _ = load_weights(Path(cfg.init), device=str(dev))
+    else:
+        net = TemporalCompletionNet(PRESETS[cfg.preset] if cfg.preset in PRESETS
+                                    else ModelConfig()).to(dev)
+    changed = any(tuple(getattr(net.cfg, k) or ()) != tuple(v) for k, v in new_tnets.items())
+    if changed:
+        wide = TemporalCompletionNet(replace(net.cfg, **new_tnets)).to(dev)
+        keep = {k: v for k, v in net.state_dict().items() if not k.startswith(ALIGN_PREFIX)}
+        missing, unexpected = wide.load_state_dict(keep, strict=False)
+        assert not unexpected and all(k.startswith(ALIGN_PREFIX) for k in missing)
+        net = wide
+    return net.train()
+
+
+def align_losses(net: TemporalCompletionNet, batch: dict, w: LossWeights
+                 ) -> dict[str, torch.Tensor]:
+    """Stage 0: the alignment T-Nets' terms of one frame (EMD of the aligned points, Huber on
+    the translation, the direct rotation loss), from the alignment alone."""
+    idx, rots, transs, aligned, _ = net.encoder.align(batch["partial"][:, 0])
+    aligned_gt = batch["aligned"][:, 0]
+    emd = sum(w.emd_res_weights[i] * emd_corresponding(a, gather_points(aligned_gt, j)).mean()
+              for i, (j, a) in enumerate(zip(idx, aligned)))
+    terms = {"emd": w.alpha * emd,
+             "huber": sum(translation_huber(t, batch["trans"][:, 0], w.huber_delta).mean()
+                          for t in transs)}
+    if w.rot:
+        rot_gt = batch["rot"][:, 0].float()
+        terms["rot"] = w.rot * sum(((r.float() - rot_gt) ** 2).sum(dim=(1, 2)).mean()
+                                   for r in rots)
+    return terms
 
 
 def frame_losses(out, batch: dict, t: int, w: LossWeights,
@@ -145,17 +196,11 @@ def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = 
     dev = _device(cfg.device)
     ckpt_path = run / f"stage{cfg.stage}.ckpt"
     out_path = run / f"stage{cfg.stage}.safetensors"
-    if cfg.init:
-        from kittishape.model.io import load_weights
-
-        net, _ = load_weights(Path(cfg.init), device=str(dev))
-        net.train()
-    else:
-        net = TemporalCompletionNet(PRESETS[cfg.preset] if cfg.preset in PRESETS
-                                    else ModelConfig()).to(dev)
-    if cfg.stage == 2:  # stage 1 frozen: only the refiner learns
+    net = build_network(cfg, dev)
+    if cfg.stage in (0, 2):  # 0: only the alignment T-Nets learn; 2: only the refiner
+        learn = ALIGN_PREFIX if cfg.stage == 0 else "refiner."
         for name, p in net.named_parameters():
-            p.requires_grad = name.startswith("refiner.")
+            p.requires_grad = name.startswith(learn)
     params = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=cfg.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(
@@ -191,7 +236,8 @@ def train(cfg: TrainConfig, weights: LossWeights = LossWeights(), quiet: bool = 
         batch = batch_for_step(ds, step, cfg.batch_size, cfg.seed)
         batch = {k: v.to(dev) for k, v in batch.items()}
         with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
-            terms = _sequence_loss(net, batch, n_frames, weights, cfg.stage)
+            terms = (align_losses(net, batch, weights) if cfg.stage == 0
+                     else _sequence_loss(net, batch, n_frames, weights, cfg.stage))
         loss = sum(terms.values())
         opt.zero_grad(set_to_none=True)
         loss.backward()
