@@ -34,9 +34,9 @@ def save_png(fig: Figure, path: Path) -> Path:
     return Path(path)
 
 
-# body, wheels, mirrors, bumpers
+# body, wheels, mirrors, bumpers, cabin (the blocks generator's)
 PART_COLORS = np.array([[0.55, 0.62, 0.75], [0.15, 0.15, 0.15], [0.8, 0.3, 0.3],
-                        [0.35, 0.38, 0.45]])
+                        [0.35, 0.38, 0.45], [0.62, 0.68, 0.8]])
 
 
 def draw_mesh(ax, vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray,
@@ -63,12 +63,13 @@ def draw_mesh(ax, vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarra
     ax.set_axis_off()
 
 
-def gallery_figure(cars: list, cols: int = 6) -> Figure:
-    """A grid of procedural cars (``CarMesh``), body blue-grey, wheels dark, mirrors red, each
-    titled with its style and ``l × w × h`` in metres."""
+def gallery_figure(cars: list, cols: int = 6, source: str = "kittishape.sim.shapes"
+                   ) -> Figure:
+    """A grid of generated cars (``CarMesh``), body blue-grey, wheels dark, mirrors red, each
+    titled with its style and ``l × w × h`` in metres; ``source`` names their generator."""
     rows = (len(cars) + cols - 1) // cols
     fig = new_figure(2.4 * cols, 1.6 * rows + 0.4)
-    fig.suptitle(f"{len(cars)} procedural cars (kittishape.sim.shapes): body, wheels, mirrors, "
+    fig.suptitle(f"{len(cars)} procedural cars ({source}): body, wheels, mirrors, "
                  "bumpers")
     for k, car in enumerate(cars):
         ax = fig.add_subplot(rows, cols, k + 1, projection="3d")

@@ -4,8 +4,8 @@
 truth ``frames.csv``'s ``cd_gt_x1e4`` uses. Against 2048 true points even a perfect shape
 scores about 3 (two independent 2048-point samples of one car), so a 16,384-point fused shape
 would win by density alone. Here the same cars are rebuilt from ``scene.json`` (their seeds,
-dims and mesh files) and sampled densely (``n`` points, 16,384 by default), so that a shape's
-CD measures its geometry; the result is cached under ``$KITTISHAPE_CACHE/truth``.
+generator, dims and mesh files) and sampled densely (``n`` points, 16,384 by default), so that a
+shape's CD measures its geometry; the result is cached under ``$KITTISHAPE_CACHE/truth``.
 """
 
 from __future__ import annotations
@@ -88,6 +88,6 @@ class DenseTruth:
             from kittishape.datasets.meshes import mesh_car
 
             return mesh_car(Path(c["mesh"]), seed)
-        from kittishape.sim.shapes import generate_car
+        from kittishape.sim.blocks import car_generator
 
-        return generate_car(seed)
+        return car_generator(c.get("generator", "procedural"))[0](seed)

@@ -460,14 +460,17 @@ def _version(sensor: str) -> str:
     return "sim-v2 (parametric sensor)" if sensor == "sim-v2" else SIM_VERSION
 
 
-def write_gallery(out: Path, count: int = 36, seed: int = 0) -> str:
-    """``kittishape gallery``: a PNG of ``count`` generated cars; returns what it drew."""
+def write_gallery(out: Path, count: int = 36, seed: int = 0, generator: str = "procedural"
+                  ) -> str:
+    """``kittishape gallery``: a PNG of ``count`` cars of ``generator`` (``procedural``, the
+    training cars, or ``blocks``: :mod:`kittishape.sim.blocks`); returns what it drew."""
     from collections import Counter
 
     from kittishape.figures.render import gallery_figure, save_png
-    from kittishape.sim.shapes import generate_car
+    from kittishape.sim.blocks import car_generator
 
-    cars = [generate_car(seed + k) for k in range(count)]
-    save_png(gallery_figure(cars, 6), out)
+    make, source = car_generator(generator)
+    cars = [make(seed + k) for k in range(count)]
+    save_png(gallery_figure(cars, 6, source), out)
     return f"{count} cars -> {out}: " + ", ".join(
         f"{k} {v}" for k, v in sorted(Counter(c.style for c in cars).items()))

@@ -201,7 +201,7 @@ def generate_car(seed: int, dims: tuple[float, float, float] | None = None,
     y_wheel = min(half_w - t_wheel / 2 + 0.015, w / 2 - t_wheel / 2)
     for xw in wheel_x:
         for side in (-1, 1):
-            v, t = _cylinder_y(r_wheel, t_wheel, (xw, side * y_wheel, z0 + r_wheel))
+            v, t = cylinder_y(r_wheel, t_wheel, (xw, side * y_wheel, z0 + r_wheel))
             parts_v.append(v)
             parts_t.append(t)
             kinds.append(np.ones(len(t), np.int8))
@@ -282,7 +282,7 @@ def _outward(v: np.ndarray, t: np.ndarray) -> np.ndarray:
     return t if vol > 0 else t[:, ::-1].copy()
 
 
-def _cylinder_y(r: float, width: float, centre: tuple[float, float, float], n: int = 20
+def cylinder_y(r: float, width: float, centre: tuple[float, float, float], n: int = 20
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Closed cylinder with its axis along y."""
     th = _ring_grid(n)

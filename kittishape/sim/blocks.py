@@ -1,0 +1,163 @@
+"""A second car generator, of convex blocks: cars the network was never trained on.
+
+The training cars (:mod:`kittishape.sim.shapes`) are lofts: smooth superellipse sections along
+the length, the cabin flowing out of the body. These are made differently: a lower body and a
+cabin, each the convex hull of a few stations (flat faces, sharp edges, chamfered ends), the
+cabin a separate narrower block standing on the body (a step at the belt line), low-poly
+wheels flush with the body's sides, optional mirrors and a rear spoiler. The cabin's placement
+gives the kind of car: three-box (boot and bonnet), two-box (hatch), one-box (van) or pickup
+(cabin ahead of a flat rear deck). Dimensions come from the same KITTI fit
+(:func:`~kittishape.sim.shapes.sample_dims`), so that the cars differ from the training cars
+in shape, not in size. Used to fit the quality calibration on cars unlike the training cars
+(``kittishape simulate --generator blocks``); never for training.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from kittishape.errors import UserError
+from kittishape.sim.shapes import CarMesh, box_mesh, cylinder_y, generate_car, sample_dims
+
+GENERATOR = "blocks"
+GENERATORS = ("procedural", GENERATOR)  # the training cars' generator, and this one
+CABINS = ("three-box", "two-box", "one-box", "pickup")
+CABIN = 4  # CarMesh part kind of the cabin block (its own kind: the truth drops what it hides)
+
+
+def car_generator(name: str) -> tuple[Callable[[int], CarMesh], str]:
+    """(seed → car, the module) of a generator named in :data:`GENERATORS`."""
+    if name == "procedural":
+        return generate_car, "kittishape.sim.shapes"
+    if name == GENERATOR:
+        return generate_block_car, "kittishape.sim.blocks"
+    raise UserError(f"unknown car generator {name!r} (one of {', '.join(GENERATORS)})")
+
+
+def convex_block(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Closed, outward-facing triangle mesh of the convex hull of (N, 3) points."""
+    from scipy.spatial import ConvexHull
+
+    hull = ConvexHull(points)
+    v = points[hull.vertices]
+    remap = np.full(len(points), -1)
+    remap[hull.vertices] = np.arange(len(hull.vertices))
+    t = remap[hull.simplices]
+    # ConvexHull does not orient its facets: make each face its outward normal's
+    n = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    flip = np.einsum("ij,ij->i", n, hull.equations[:, :3]) < 0
+    t[flip] = t[flip][:, ::-1]
+    return v, t.astype(np.int32)
+
+
+def _stations(rows: list[tuple[float, float, float, float]]) -> np.ndarray:
+    """(4·K, 3) corner points of stations (x, z_low, z_high, half width)."""
+    return np.array([(x, s * hw, z) for x, zl, zh, hw in rows for s in (-1, 1)
+                     for z in (zl, zh)], np.float64)
+
+
+def generate_block_car(seed: int, dims: tuple[float, float, float] | None = None,
+                       cabin: str | None = None) -> CarMesh:
+    """One car of blocks, deterministic given ``seed`` (see the module docs).
+
+    Args:
+        dims: (l, w, h) metres; drawn from the KITTI fit when None.
+        cabin: one of :data:`CABINS`; drawn when None.
+
+    Returns:
+        A :class:`CarMesh` exactly inside its ``l × w × h`` box (x forward, z up); parts 0 the
+        lower body, :data:`CABIN` the cabin (its sides glass), 1 wheels, 2 mirrors, 3 the
+        spoiler; ``style`` is ``blocks-<cabin>``.
+    """
+    rng = np.random.default_rng([seed, 0xB10C])
+    l, w, h = dims if dims is not None else sample_dims(rng)
+    cabin = cabin or CABINS[int(rng.choice(len(CABINS), p=[0.4, 0.3, 0.15, 0.15]))]
+    z0, top = -h / 2, h / 2
+    mirrors = rng.random() < 0.6
+    hw = w / 2 - (0.07 if mirrors else 0.0)
+
+    # lower body: four stations, chamfered at both ends in side and plan view
+    z_b = z0 + rng.uniform(0.08, 0.18) * h
+    z_rear = z0 + rng.uniform(0.45, 0.68) * h
+    z_front = z0 + rng.uniform(0.40, 0.60) * h
+    rx, fx = rng.uniform(0.02, 0.14, 2) * l
+    body = _stations([
+        (-l / 2, z_b + rng.uniform(0.0, 0.08) * h, z_rear - rng.uniform(0.0, 0.10) * h,
+         hw * rng.uniform(0.75, 0.97)),
+        (-l / 2 + rx, z_b, z_rear, hw),
+        (l / 2 - fx, z_b, z_front, hw),
+        (l / 2, z_b + rng.uniform(0.02, 0.10) * h, z_front - rng.uniform(0.03, 0.14) * h,
+         hw * rng.uniform(0.75, 0.97)),
+    ])
+
+    # cabin: a block on the body, its base where the body's top is at its ends
+    if cabin == "three-box":
+        xr, xf = rng.uniform(-0.32, -0.15) * l, rng.uniform(0.10, 0.28) * l
+    elif cabin == "two-box":
+        xr, xf = -l / 2 + rng.uniform(0.02, 0.08) * l, rng.uniform(0.10, 0.28) * l
+    elif cabin == "one-box":
+        xr, xf = -l / 2 + rng.uniform(0.01, 0.04) * l, rng.uniform(0.30, 0.42) * l
+    else:
+        xr, xf = rng.uniform(-0.12, 0.02) * l, rng.uniform(0.22, 0.36) * l
+    span = xf - xr
+    xr_top = xr + rng.uniform(0.0, 0.25) * span
+    xf_top = max(xf - rng.uniform(0.15, 0.45) * span, xr_top + 0.25 * span)
+    body_top = np.interp([xr, xf], [-l / 2 + rx, l / 2 - fx], [z_rear, z_front])
+    z_cab = float(min(body_top)) - 0.02  # sunk into the body: one solid
+    c_hw = hw * rng.uniform(0.82, 0.98)
+    cab = _stations([(xr, z_cab, z_cab, c_hw), (xf, z_cab, z_cab, c_hw),
+                     (xr_top, top, top, c_hw * (1 - rng.uniform(0.05, 0.25))),
+                     (xf_top, top, top, c_hw * (1 - rng.uniform(0.05, 0.25)))])
+    parts = [convex_block(body), convex_block(cab)]
+    kinds = [0, CABIN]
+    r = float(np.clip(rng.uniform(0.17, 0.25) * h, 0.25, 0.42))
+    t_w = rng.uniform(0.16, 0.25)
+    base = rng.uniform(0.55, 0.68) * l
+    room = l / 2 - r - base / 2  # the wheels stay inside the length
+    mid = float(np.clip(rng.uniform(-0.04, 0.04) * l, -room, room))
+    for xw in (mid - base / 2, mid + base / 2):
+        for s in (-1, 1):
+            parts.append(cylinder_y(r, t_w, (xw, s * (hw - t_w / 2), z0 + r), n=12))
+            kinds.append(1)
+    if mirrors:
+        xm = xf - 0.05 * span
+        zm = max(body_top[1], z_cab) + 0.05
+        for s in (-1, 1):
+            lo, hi = (xm - 0.08, s * (c_hw - 0.04), zm - 0.05), (xm + 0.08, s * w / 2, zm + 0.06)
+            parts.append(box_mesh(np.minimum(lo, hi), np.maximum(lo, hi)))
+            kinds.append(2)
+    if cabin == "three-box" and rng.random() < 0.3:
+        z_s = z_rear - 0.01
+        parts.append(box_mesh((-l / 2 + 0.02 * l, -0.85 * hw, z_s),
+                              (-l / 2 + rng.uniform(0.08, 0.14) * l, 0.85 * hw,
+                               min(z_s + rng.uniform(0.04, 0.10) * h, top))))
+        kinds.append(3)
+
+    offs = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
+    vertices = np.concatenate([v for v, _ in parts])
+    triangles = np.concatenate([t + o for (_, t), o in zip(parts, offs)]).astype(np.int32)
+    part = np.concatenate([np.full(len(t), k, np.int8) for (_, t), k in zip(parts, kinds)])
+    n = np.cross(vertices[triangles[:, 1]] - vertices[triangles[:, 0]],
+                 vertices[triangles[:, 2]] - vertices[triangles[:, 0]])
+    nz = np.abs(n[:, 2]) / np.maximum(np.linalg.norm(n, axis=1), 1e-12)
+    glass = (part == CABIN) & (nz < 0.9)
+    return CarMesh(vertices, triangles, part, (float(l), float(w), float(h)), f"blocks-{cabin}",
+                   seed, glass)
+
+
+class BlockCars:
+    """A simulated sequence's cars from :func:`generate_block_car` (a
+    :class:`~kittishape.sim.sequence.CarSource`; ``kittishape simulate --generator blocks``)."""
+
+    def make(self, i: int, seed: int) -> CarMesh:
+        return generate_block_car(seed)
+
+    def truth(self, car: CarMesh, n: int, seed: int) -> np.ndarray:
+        from kittishape.sim.shapes import ground_truth_points
+
+        return ground_truth_points(car, n, seed=seed)
+
+    def info(self, i: int) -> dict:
+        return {"generator": GENERATOR}

@@ -1,0 +1,87 @@
+"""The blocks generator (kittishape.sim.blocks): closed cars in their box, seeded, unlike the
+training cars, and simulated sequences whose truth rebuilds them."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from kittishape.cli.main import cli
+
+from kittishape.neighbours.search import chamfer_np, nn_sq_np
+from kittishape.sim.blocks import CABIN, CABINS, generate_block_car
+from kittishape.sim.shapes import generate_car, ground_truth_points
+
+
+@pytest.mark.parametrize("cabin", CABINS)
+def test_block_cars_are_closed_parts_filling_their_box(cabin):
+    for seed in range(3):
+        car = generate_block_car(seed, cabin=cabin)
+        assert car.style == f"blocks-{cabin}"
+        d = np.array(car.dims)
+        np.testing.assert_allclose(car.vertices.min(0), -d / 2, atol=1e-9)
+        np.testing.assert_allclose(car.vertices.max(0), d / 2, atol=1e-9)
+        for k in np.unique(car.part):
+            v, t = car.parts(k)
+            edges = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), 1)
+            _, count = np.unique(edges, axis=0, return_counts=True)
+            assert (count == 2).all()  # closed: every edge between two triangles
+            tri = v[t]
+            n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            assert np.einsum("ij,ij->i", tri[:, 0], n).sum() > 0  # outward winding
+        for k in (0, CABIN):  # the convex blocks: every face points away from the centre
+            v, t = car.parts(k)
+            tri = v[t]
+            n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            assert (np.einsum("ij,ij->i", n, tri.mean(1) - v.mean(0)) > 0).all()
+        assert car.glass.any() and not car.glass[car.part != CABIN].any()
+
+
+def test_block_cars_are_seeded():
+    a, a2, b = generate_block_car(1), generate_block_car(1), generate_block_car(2)
+    np.testing.assert_array_equal(a.vertices, a2.vertices)
+    assert a.dims != b.dims
+    assert {generate_block_car(s).style for s in range(30)} == {f"blocks-{c}" for c in CABINS}
+
+
+def test_block_cars_lie_outside_the_training_cars():
+    """A block car is further from its nearest training car than a new training car is
+    (normalised CD to the nearest of eight), by a clear margin."""
+    def points(car):
+        return ground_truth_points(car, 512, seed=0) / math.sqrt(sum(x * x for x in car.dims))
+
+    ref = [points(generate_car(1000 + k)) for k in range(8)]
+
+    def nearest(p):
+        return min(chamfer_np(p, r) for r in ref)
+
+    new_training = [nearest(points(generate_car(2000 + k))) for k in range(5)]
+    blocks = [nearest(points(generate_block_car(3000 + k))) for k in range(5)]
+    assert np.median(blocks) > 1.4 * np.median(new_training)
+
+
+def test_simulate_blocks_stores_cars_that_the_truth_rebuilds(tmp_path):
+    from kittishape.research.fuse_truth import DenseTruth
+
+    res = CliRunner().invoke(cli, ["simulate", "--seq", "2", "--out", str(tmp_path), "--frames",
+                                   "2", "--cars", "2", "--generator", "blocks", "-q"])
+    assert res.exit_code == 0, res.output
+    shapes = tmp_path / "training" / "shapes" / "0002"
+    scene = json.loads((shapes / "scene.json").read_text())
+    car = scene["cars"][0]
+    assert car["generator"] == "blocks" and car["style"].startswith("blocks-")
+    stored = np.load(shapes / f"{car['track_id']:04d}.npy")
+    truth = DenseTruth(shapes, n=4096)
+    assert truth.car(car["track_id"]).style == car["style"]
+    dense = truth.points(car["track_id"])
+    diag = math.sqrt(sum(d * d for d in car["dims_lwh"]))
+    assert np.sqrt(nn_sq_np(stored, dense)).mean() < 0.01 * diag
+
+
+def test_simulate_refuses_meshes_with_another_generator(tmp_path):
+    res = CliRunner().invoke(cli, ["simulate", "--seq", "1", "--out", str(tmp_path),
+                                   "--meshes", str(tmp_path), "--generator", "blocks"])
+    assert res.exit_code == 2 and "exclude" in res.output
