@@ -82,10 +82,14 @@ def export(run_dirs, fmt, out, seq, min_quality, box, overwrite, quiet) -> None:
 @click.option("--fit", "fit_runs", multiple=True, type=click.Path(path_type=Path),
               help="Runs on simulated sequences the quality models are fitted on "
                    "(procedural cars); repeatable.")
-@click.option("--report", "report_runs", multiple=True, required=True,
-              type=click.Path(path_type=Path),
+@click.option("--report", "report_runs", multiple=True, type=click.Path(path_type=Path),
               help="Runs on simulated sequences the figures are reported on (e.g. the "
                    "validation meshes'); repeatable.")
+@click.option("--held-out", "held_runs", multiple=True, type=click.Path(path_type=Path),
+              help="Runs on simulated sequences whose quality figures are printed out of "
+                   "sample: each sequence predicted by the calibration fitted on the --fit "
+                   "sequences other than it (judges a fit set without the validation "
+                   "meshes); repeatable.")
 @click.option("--write-calibration", is_flag=True,
               help="Write the models fitted on --fit as the shipped calibration.")
 @click.option("--ablations", is_flag=True, help="Fused CD without each step of the fusion.")
@@ -93,11 +97,12 @@ def export(run_dirs, fmt, out, seq, min_quality, box, overwrite, quiet) -> None:
 @click.option("--open3d-watertight", is_flag=True,
               help="Also open3d's is_watertight (self-intersections too; seconds per mesh).")
 @click.option("--quiet", "-q", is_flag=True)
-def fuse_eval(fit_runs, report_runs, write_calibration, ablations, make_mesh,
+def fuse_eval(fit_runs, report_runs, held_runs, write_calibration, ablations, make_mesh,
               open3d_watertight, quiet) -> None:
     """Print the products' figures against truth on simulated sequences: fused shape vs the
     best and the mean frame, mesh <-> truth distances and the watertight share, and the
-    quality score's Spearman correlation with CD to truth."""
+    quality score's Spearman correlation with CD to truth (on --report with the fitted or
+    the shipped calibration; on --held-out out of sample)."""
     from kittishape import progress
     from kittishape.products.mesh import MeshConfig
     from kittishape.products.quality import load_calibration
@@ -105,6 +110,10 @@ def fuse_eval(fit_runs, report_runs, write_calibration, ablations, make_mesh,
 
     if write_calibration and not fit_runs:
         raise UserError("--write-calibration needs --fit runs")
+    if held_runs and not fit_runs:
+        raise UserError("--held-out needs --fit runs")
+    if not report_runs and not held_runs:
+        raise UserError("nothing to report: pass --report or --held-out runs")
 
     def gather(runs, mesh: bool, o3d: bool, abl: bool):
         return ev.collect(list(runs), mesh_cfg=MeshConfig() if mesh else None,
@@ -121,8 +130,13 @@ def fuse_eval(fit_runs, report_runs, write_calibration, ablations, make_mesh,
                    f"{', '.join(info['tracklet_features'])} (rho {info['tracklet_cv_rho']:.3f})")
         if write_calibration:
             click.echo(f"calibration -> {ev.write_calibration(fm, tm, info)}")
+        if held_runs:
+            _print_held_out(ev, fitted, [gather([h], False, False, False) for h in held_runs],
+                            held_runs)
     else:
         fm, tm = load_calibration()
+    if not report_runs:
+        return
     results = gather(report_runs, make_mesh, open3d_watertight, ablations)
     click.echo("\nFused shape: CD x1e4 to the dense truth (tracklet units); frames' outputs "
                "2048 points, fused as written and resampled to 2048")
@@ -131,12 +145,7 @@ def fuse_eval(fit_runs, report_runs, write_calibration, ablations, make_mesh,
         click.echo(f"\nMesh (watertight: tracklets with >= {ev.MIN_MESH_OUTPUTS} outputs) "
                    "beside the fused points: mean distance [cm] each way, surface CD x1e4")
         click.echo(ev.format_rows(ev.mesh_table(results)))
-    q = ev.quality_figures(results, fm, tm)
-    click.echo(f"\nQuality: Spearman rho (expected vs true CD) over {int(q['outputs'])} "
-               f"outputs {q['rho']:.3f}; worst decile flagged by the lowest-quality decile "
-               f"{q['worst_decile_flagged']:.2f}; median rho within a tracklet "
-               f"{q['rho_within_tracklet_median']:.3f}; over {int(q['tracklets'])} tracklets "
-               f"{q['rho_tracklets']:.3f}")
+    click.echo("\nQuality: " + _quality_line(ev.quality_figures(results, fm, tm)))
     secs = [r.seconds for r in results if "mesh" in r.seconds and r.outputs >= 35]
     if secs:
         import numpy as np
@@ -145,6 +154,29 @@ def fuse_eval(fit_runs, report_runs, write_calibration, ablations, make_mesh,
         click.echo(f"time (this machine, shared: not a benchmark): fuse {fz:.2f} s + mesh "
                    f"{me:.2f} s per tracklet of >= 35 outputs (median); kittishape fuse-bench "
                    "times it against a baseline")
+
+
+def _quality_line(q: dict) -> str:
+    return (f"Spearman rho (expected vs true CD) over {int(q['outputs'])} outputs "
+            f"{q['rho']:.3f}; worst decile flagged by the lowest-quality decile "
+            f"{q['worst_decile_flagged']:.2f}; median rho within a tracklet "
+            f"{q['rho_within_tracklet_median']:.3f}; over {int(q['tracklets'])} tracklets "
+            f"{q['rho_tracklets']:.3f}")
+
+
+def _print_held_out(ev, fitted: list, held: list[list], names) -> None:
+    """The out-of-sample quality figures of each --held-out run and of all of them pooled."""
+    pooled = [r for rs in held for r in rs]
+    preds = ev.held_out(fitted, pooled)
+    click.echo("\nQuality out of sample (each sequence by the calibration fitted on the "
+               "other --fit sequences):")
+    k = 0
+    for name, rs in zip(names, held):
+        click.echo(f"  {name}: " + _quality_line(ev.quality_figures(rs,
+                                                                     preds=preds[k:k + len(rs)])))
+        k += len(rs)
+    if len(held) > 1:
+        click.echo("  pooled: " + _quality_line(ev.quality_figures(pooled, preds=preds)))
 
 
 @click.command("fuse-bench")

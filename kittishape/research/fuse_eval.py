@@ -18,7 +18,9 @@ all in the tracklet's canonical frame (unit: its median box diagonal):
 
 :func:`calibrate` fits the two quality models on one set of runs (leave-one-sequence-out
 cross-validation picks the features: the fewest within 0.005 of the best ρ) and the report is
-made on another.
+made on another. :func:`held_out` gives the same figures out of sample on the fit set itself
+(each sequence predicted by a calibration fitted without it), which is how a fit set is judged
+without the validation meshes.
 """
 
 from __future__ import annotations
@@ -262,25 +264,57 @@ def write_calibration(frame_model: LinearModel, tracklet_model: LinearModel, inf
 
 
 # ---------------------------------------------------------------------------------- report
-def quality_figures(results: list[TrackletResult], frame_model: LinearModel,
-                    tracklet_model: LinearModel) -> dict[str, float]:
-    """ρ (predicted vs true CD) over outputs and over tracklets; the worst decile flagged."""
-    x = np.concatenate([r.x for r in results])
+def predictions(results: list[TrackletResult], frame_model: LinearModel,
+                tracklet_model: LinearModel) -> list[tuple[np.ndarray, float]]:
+    """Per tracklet: the predicted log CD of its outputs (F,) and its fused shape's predicted
+    CD."""
+    out = []
+    for r in results:
+        lp = frame_model.predict_log_cd(select(r.x, FRAME_FEATURES, frame_model.features))
+        tx = tracklet_features(r.x, lp)[None]
+        _, tcd = tracklet_model.score(select(tx, TRACKLET_FEATURES, tracklet_model.features))
+        out.append((lp, float(tcd[0])))
+    return out
+
+
+def held_out(fit_results: list[TrackletResult], results: list[TrackletResult]
+             ) -> list[tuple[np.ndarray, float]]:
+    """:func:`predictions` of ``results``, each sequence's by the calibration
+    (:func:`calibrate`, its feature choice included) fitted on the ``fit_results`` of the
+    other sequences: out of sample for a sequence of the fit set, the full fit for any other."""
+    out: list = [None] * len(results)
+    for grp in sorted({r.group for r in results}):
+        rest = [r for r in fit_results if r.group != grp]
+        if len({r.group for r in rest}) < 2:
+            raise UserError("held-out figures need at least two fit sequences besides the one "
+                            "held out")
+        fm, tm, _ = calibrate(rest)
+        idx = [i for i, r in enumerate(results) if r.group == grp]
+        for i, p in zip(idx, predictions([results[i] for i in idx], fm, tm)):
+            out[i] = p
+    return out
+
+
+def quality_figures(results: list[TrackletResult], frame_model: LinearModel | None = None,
+                    tracklet_model: LinearModel | None = None,
+                    preds: list[tuple[np.ndarray, float]] | None = None) -> dict[str, float]:
+    """ρ (predicted vs true CD) over outputs and over tracklets; the share of the worst decile
+    (by true CD) in the decile predicted worst (the lowest quality); the median ρ within a
+    tracklet. From the two models, or from ``preds`` (:func:`predictions`, :func:`held_out`)."""
+    if preds is None:
+        preds = predictions(results, frame_model, tracklet_model)
     y = np.concatenate([r.frame_cd for r in results])
-    q, cd = frame_model.score(select(x, FRAME_FEATURES, frame_model.features))
+    lp = np.concatenate([p for p, _ in preds])
     worst = y >= np.quantile(y, 0.9)
-    flagged = q <= np.quantile(q, 0.1)
-    tx = np.stack([tracklet_features(r.x, frame_model.predict_log_cd(
-        select(r.x, FRAME_FEATURES, frame_model.features))) for r in results])
-    _, tcd = tracklet_model.score(select(tx, TRACKLET_FEATURES, tracklet_model.features))
-    within = [_spearman(frame_model.predict_log_cd(select(r.x, FRAME_FEATURES,
-                                                          frame_model.features)), r.frame_cd)
-              for r in results if r.outputs >= MIN_MESH_OUTPUTS]
-    return {"outputs": float(len(y)), "rho": _spearman(cd, y),
+    flagged = lp >= np.quantile(lp, 0.9)  # quality falls as the predicted CD rises
+    within = [_spearman(p, r.frame_cd) for r, (p, _) in zip(results, preds)
+              if r.outputs >= MIN_MESH_OUTPUTS]
+    return {"outputs": float(len(y)), "rho": _spearman(lp, y),
             "worst_decile_flagged": float((worst & flagged).sum() / max(worst.sum(), 1)),
             "rho_within_tracklet_median": float(np.nanmedian(within)) if within else math.nan,
             "tracklets": float(len(results)),
-            "rho_tracklets": _spearman(tcd, np.array([r.fused_cd for r in results]))}
+            "rho_tracklets": _spearman(np.array([t for _, t in preds]),
+                                       np.array([r.fused_cd for r in results]))}
 
 
 def fused_table(results: list[TrackletResult]) -> list[dict]:
