@@ -189,6 +189,48 @@ def test_quality_ranks_a_shifted_output_below_the_right_ones():
     assert cd[4] > np.delete(cd, 4).max()
 
 
+def _synthetic_results(seed: int = 0) -> list:
+    """Tracklets of four sequences whose log CD follows the crop points' log, with noise."""
+    from kittishape.products.quality import FRAME_FEATURES
+    from kittishape.research.fuse_eval import TrackletResult
+
+    rng = np.random.default_rng(seed)
+    col = FRAME_FEATURES.index("log_points")
+    out = []
+    for g in range(4):
+        for t in range(3):
+            x = rng.normal(0, 1, (12, len(FRAME_FEATURES)))
+            cd = np.exp(1.0 - 0.8 * x[:, col] + rng.normal(0, 0.3, 12))
+            out.append(TrackletResult(f"run/{g:04d}", f"{g}-{t}", False, cd, x,
+                                      float(cd.mean()), float(cd.mean()), float(cd.mean())))
+    return out
+
+
+def test_held_out_quality_never_sees_the_sequence_it_predicts():
+    from kittishape.research.fuse_eval import held_out, quality_figures
+
+    res = _synthetic_results()
+    preds = held_out(res, res)
+    assert quality_figures(res, preds=preds)["rho"] > 0.6  # the signal, each in its place
+    scrambled = _synthetic_results()
+    for r in scrambled:
+        if r.group == "run/0001":  # its truth changed: only the others' fits see it
+            r.frame_cd = r.frame_cd[::-1].copy()
+    again = held_out(scrambled, scrambled)
+    for r, (a, _), (b, _) in zip(res, preds, again):
+        if r.group == "run/0001":
+            np.testing.assert_array_equal(a, b)
+        else:
+            assert not np.allclose(a, b)
+
+
+def test_fuse_eval_refuses_held_out_without_a_fit_and_an_empty_report(tmp_path):
+    res = run("fuse-eval", "--held-out", tmp_path)
+    assert res.exit_code == 2 and "--held-out needs --fit" in res.output
+    res = run("fuse-eval")
+    assert res.exit_code == 2 and "nothing to report" in res.output
+
+
 # ------------------------------------------------------------------------------ the command
 def test_complete_offline_writes_the_products(fused_run: Path):
     tracklets = rows_of(fused_run / "tracklets.csv")
