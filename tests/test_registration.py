@@ -226,3 +226,47 @@ def test_pose_refinement_moves_the_pose_and_keeps_the_observation_in_place() -> 
             assert np.linalg.det(cb.rotation) > 0
             moved = max(moved, _angle(ca.rotation @ cb.rotation.T))
     assert 0.0 < moved < PoseRefineConfig().max_rot_deg
+
+
+def _rolled_starts(n_cars: int, roll_deg: float, tmp_path, error: str = "paper"):
+    """Lidar crops of procedural cars under pose-error model ``error``, the true shapes as
+    targets, and starts that are the true alignment turned by ``roll_deg`` about x."""
+    from kittishape.datasets.simcars import SimCarsDataset, write_split
+    from kittishape.geometry.rotations import euler_to_matrix
+
+    write_split(tmp_path, "test", n_cars)
+    ds = SimCarsDataset(tmp_path, "test", n_frames=1, n_points=512, kind="lidar",
+                        error=error, seed=1)
+    q = euler_to_matrix(np.radians(np.array([roll_deg, 0.0, 0.0])))
+    obs = [ds.observation(i) for i in range(len(ds))]
+    return ([o.observed[0] for o in obs], np.stack([o.gt for o in obs]),
+            np.stack([q @ o.rot[0] for o in obs]), np.stack([q @ o.trans[0] for o in obs]),
+            np.stack([o.rot[0] for o in obs]))
+
+
+def test_tilted_starts_free_icp_from_a_rolled_pose(tmp_path):
+    """From an 8° roll error, onto the true shape: ICP from the one start keeps most of the
+    tilt (one-sided crops), the extra starts remove most of it."""
+    src, tgt, r0, t0, truth = _rolled_starts(8, 8.0, tmp_path)
+    assert all(tilt_deg(r) >= 3.0 for r in r0)  # tilted: the starts apply
+
+    def tilt_error(cfg):
+        r, _, ok = refine_poses(src, tgt, r0, t0, cfg)
+        assert ok.all()
+        return np.array([tilt_deg(x) for x in r @ truth.transpose(0, 2, 1)])
+
+    one = tilt_error(PoseRefineConfig(tilt_starts=()))
+    many = tilt_error(PoseRefineConfig())
+    assert many.mean() < 0.6 * one.mean()
+    assert many.mean() < 3.0
+
+
+def test_upright_inputs_take_one_start(tmp_path):
+    """An upright input (every tracker's box) is registered exactly as without the starts."""
+
+    src, tgt, r0, t0, _ = _rolled_starts(3, 1.0, tmp_path, "kitti")  # below the 3° gate
+    assert all(0.5 < tilt_deg(r) < 3.0 for r in r0)
+    a = refine_poses(src, tgt, r0, t0, PoseRefineConfig(tilt_starts=()))
+    b = refine_poses(src, tgt, r0, t0, PoseRefineConfig())
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)

@@ -26,12 +26,12 @@ ten times faster, and falls back to the reference otherwise.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from kittishape.geometry.rotations import rotation_angle, yaw_of
+from kittishape.geometry.rotations import euler_to_matrix, rotation_angle, yaw_of
 from kittishape.native import nn_kernel as _nn_native  # None: refine_poses loops in NumPy
 
 _NATIVE = _nn_native is not None  # tests switch it off
@@ -48,6 +48,10 @@ class PoseRefineConfig:
     max_rot_deg: float = 20.0
     max_shift: float = 0.15
     level: bool = True  # an upright car is levelled: the T-Net's roll and pitch set to 0
+    # a tilted input is registered from the T-Net's pose turned by each of these (roll, pitch)
+    # offsets too (degrees, about the crop's centre), and the end with the lowest residual kept
+    tilt_starts: tuple[tuple[float, float], ...] = tuple(
+        (r, p) for r in (-10.0, -5.0, 0.0, 5.0, 10.0) for p in (-5.0, 0.0, 5.0))
 
 
 def tilt_deg(rot: np.ndarray) -> float:
@@ -138,8 +142,68 @@ def _finish(r: np.ndarray, t: np.ndarray, r0: np.ndarray, t0: np.ndarray, up: np
 
 
 def refine_poses(sources: list[np.ndarray], targets: np.ndarray, rots: np.ndarray,
-                 trans: np.ndarray, cfg: PoseRefineConfig = PoseRefineConfig(), workers: int = 1
+                 trans: np.ndarray, cfg: PoseRefineConfig = PoseRefineConfig(), workers: int = 1,
+                 starts_for: np.ndarray | None = None
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`refine_poses_once`, and for tilted inputs (the T-Net's tilt at least
+    ``cfg.tilt_gate_deg``) again from each of ``cfg.tilt_starts``: the accepted end whose crop
+    lies closest to the completion (mean nearest-neighbour distance) is kept. ``starts_for``
+    (B,) bool narrows which inputs may take the extra starts (the pipeline: those whose box is
+    tilted; a tracker's upright box is levelled by the pose gate whatever the tilt).
+
+    Point-to-point ICP of a one-sided crop stops where it starts in roll and pitch: from the
+    T-Net's pose it removed a fifth of the residual tilt on sim-v3 test cars, also onto the true
+    shape (docs/history.md, "The T-Nets' tilt"). Upright inputs (every tracker's box) take one
+    start, as before. Same arguments and returns as :func:`refine_poses_once`.
+    """
+    r, t, ok = refine_poses_once(sources, targets, rots, trans, cfg, workers)
+    b = len(sources)
+    if b == 0 or not cfg.tilt_starts:
+        return r, t, ok
+    r0 = np.asarray(rots, np.float64).reshape(b, 3, 3)
+    t0 = np.asarray(trans, np.float64).reshape(b, 3)
+    tilted = np.array([tilt_deg(x) >= cfg.tilt_gate_deg for x in r0])
+    tilted &= np.array([len(s) >= 3 for s in sources])
+    if starts_for is not None:
+        tilted &= np.asarray(starts_for, bool).reshape(-1)
+    if not tilted.any():
+        return r, t, ok
+    idx = np.flatnonzero(tilted)
+    tgt = np.asarray(targets, np.float64).reshape(b, -1, 3)
+    src = [np.asarray(sources[i], np.float64) for i in idx]
+    trees = [cKDTree(tgt[i]) for i in idx]
+
+    def residual(rr: np.ndarray, tt: np.ndarray) -> np.ndarray:
+        return np.array([tree.query(s @ rr[k].T + tt[k])[0].mean()
+                         for k, (s, tree) in enumerate(zip(src, trees))])
+
+    best_r, best_t, best_ok = r[idx].copy(), t[idx].copy(), ok[idx].copy()
+    best_e = np.where(best_ok, residual(best_r, best_t), np.inf)
+    # about the crop's centre in the canonical frame, so a start turns the car, not moves it
+    cent = np.stack([(s @ r0[i].T + t0[i]).mean(0) for s, i in zip(src, idx)])
+    for roll, pitch in cfg.tilt_starts:
+        if roll == 0.0 and pitch == 0.0:
+            continue
+        q = euler_to_matrix(np.radians(np.array([roll, pitch, 0.0])))
+        rs = q[None] @ r0[idx]
+        ts = (q[None] @ (t0[idx] - cent)[:, :, None])[:, :, 0] + cent
+        rr, tt, _ = refine_poses_once(src, tgt[idx], rs, ts, replace(cfg, max_rot_deg=math.inf,
+                                                                    max_shift=math.inf,
+                                                                    tilt_gate_deg=-1.0), workers)
+        # the bounds hold against the T-Net's pose, not the start's
+        rr, tt, good = _finish(rr, tt, r0[idx], t0[idx], np.zeros(len(idx), bool),
+                               np.ones(len(idx), bool), replace(cfg, level=False))
+        e = np.where(good, residual(rr, tt), np.inf)
+        m = e < best_e
+        best_r[m], best_t[m], best_ok[m], best_e[m] = rr[m], tt[m], True, e[m]
+    r, t, ok = r.copy(), t.copy(), ok.copy()
+    r[idx], t[idx], ok[idx] = best_r, best_t, best_ok
+    return r, t, ok
+
+
+def refine_poses_once(sources: list[np.ndarray], targets: np.ndarray, rots: np.ndarray,
+                      trans: np.ndarray, cfg: PoseRefineConfig = PoseRefineConfig(),
+                      workers: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`refine_pose` for a batch: the iterations in the C kernel where it is built.
 
     Args:

@@ -184,16 +184,19 @@ class TemporalMethod(CompletionMethod):
                 sources = [np.unique(s, axis=0) for s in x[:b].float().cpu().numpy()]
             coarse = out.coarse[:b].float().cpu().numpy()
             r0, t0 = rot[:b].copy(), tr[:b].copy()
-            rot[:b], tr[:b], _ = refine_poses(sources, coarse, r0, t0)
+            # a tracker's box is upright in the sensor frame; without the boxes, the T-Net's
+            # answer is all there is to go by
+            box_up = (None if frames is None or self.gate is None else
+                      np.array([box_tilt_deg(f.obj_to_velo) < self.gate.tilt_gate_deg
+                                for f in frames]))
+            rot[:b], tr[:b], _ = refine_poses(sources, coarse, r0, t0,
+                                              starts_for=None if box_up is None else ~box_up)
             if self.gate is not None:
                 from kittishape.methods.registration import tilt_deg
 
                 own = rot[:b].copy(), tr[:b].copy()
                 n_obs = [len(s) for s in sources] if n_observed is None else n_observed
-                # a tracker's box is upright in the sensor frame; without the boxes, the
-                # T-Net's answer is all there is to go by
-                upright = ([box_tilt_deg(f.obj_to_velo) < self.gate.tilt_gate_deg
-                            for f in frames] if frames is not None
+                upright = (box_up if box_up is not None
                            else [tilt_deg(r) < self.gate.tilt_gate_deg for r in r0])
                 rot[:b], tr[:b], decisions = gate_poses(own[0], own[1], np.asarray(n_obs),
                                                         np.asarray(upright), self.gate)
