@@ -15,7 +15,9 @@ completion's extent (a completion 10 cm short moves the centre 5 cm), which made
 worse on the real meshes and on real KITTI while the yaw got better everywhere
 (docs/history.md). A tilted input (the paper's disturbance) is registered in 6 DoF, centre
 included. Corrections beyond ``max_rot_deg`` / ``max_shift`` are refused (the T-Net's pose is
-kept): ICP onto a wrong shape can slide.
+kept): ICP onto a wrong shape can slide. A one-sided crop barely turns in roll and pitch under
+point-to-point ICP, so a tilted input is registered from a grid of roll / pitch starts too
+(``tilt_starts``), the end closest to the completion kept (:func:`refine_poses`).
 
 :func:`refine_pose` is the reference (one object, NumPy and cKDTree); :func:`refine_poses` runs a
 batch through the C kernel ``_nn_native.icp`` where it is built (the same loop: the grid's exact
