@@ -130,7 +130,7 @@ def test_native_icp_matches_the_reference(car, upright: bool) -> None:
     assert all((tilt_deg(r) < PoseRefineConfig().tilt_gate_deg) == upright for r in rots)
     targets = np.repeat(full[None], len(cases), 0)
     r_ref, t_ref, ok_ref = _reference(sources, full, rots, trans)
-    r, t, ok = refine_poses(sources, targets, rots, trans)
+    r, t, ok = registration.refine_poses_once(sources, targets, rots, trans)
     assert ok_ref[:-1].all()  # the six full crops are refined (not refused)
     np.testing.assert_array_equal(ok, ok_ref)
     np.testing.assert_allclose(r, r_ref, rtol=0, atol=1e-9)
@@ -148,7 +148,7 @@ def test_native_icp_batch_of_different_sizes(car) -> None:
     # other targets per object: the car moved and subsampled
     targets = np.stack([full[i::2][:1000] + 0.01 * i for i in range(len(cases))])
     out = [refine_pose(s, targets[i], rots[i], trans[i], cfg) for i, s in enumerate(sources)]
-    r, t, ok = refine_poses(sources, targets, rots, trans, cfg, workers=2)
+    r, t, ok = registration.refine_poses_once(sources, targets, rots, trans, cfg, workers=2)
     for i, (ri, ti, oki) in enumerate(out):
         assert ok[i] == oki
         np.testing.assert_allclose(r[i], ri, rtol=0, atol=1e-9)
@@ -175,8 +175,8 @@ def test_native_icp_refuses_non_finite_input(car) -> None:
 
 @pytest.mark.parametrize("native", [True, False])
 def test_refine_poses_equals_refine_pose(car, monkeypatch, native: bool) -> None:
-    """Either path (the kernel, or the loop over refine_pose without it), and trimmed ICP
-    (always the loop)."""
+    """Either path of the one-start batch (the kernel, or the loop over refine_pose without it),
+    and trimmed ICP (always the loop)."""
     if native and not registration._NATIVE:
         pytest.skip("kittishape.native._nn.icp not built (python setup.py build_ext --inplace)")
     monkeypatch.setattr(registration, "_NATIVE", native)
@@ -187,7 +187,7 @@ def test_refine_poses_equals_refine_pose(car, monkeypatch, native: bool) -> None
     targets = np.repeat(full[None], len(cases), 0)
     for cfg in (PoseRefineConfig(), PoseRefineConfig(keep=0.9)):
         r_ref, t_ref, ok_ref = _reference(sources, full, rots, trans, cfg)
-        r, t, ok = refine_poses(sources, targets, rots, trans, cfg)
+        r, t, ok = registration.refine_poses_once(sources, targets, rots, trans, cfg)
         np.testing.assert_array_equal(ok, ok_ref)
         np.testing.assert_allclose(r, r_ref, rtol=0, atol=1e-9)
         np.testing.assert_allclose(t, t_ref, rtol=0, atol=1e-9)
@@ -270,3 +270,40 @@ def test_upright_inputs_take_one_start(tmp_path):
     b = refine_poses(src, tgt, r0, t0, PoseRefineConfig())
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x, y)
+
+
+def test_point_to_plane_step_turns_the_crop_about_its_centroid(tmp_path):
+    """The point-to-plane step after the starts moves the pose, but by default only turns the
+    crop about its centroid, which stays where point-to-point put it."""
+    src, tgt, r0, t0, _ = _rolled_starts(4, 8.0, tmp_path)
+    r_pp, t_pp, ok_pp = refine_poses(src, tgt, r0, t0, PoseRefineConfig(tilt_plane=False))
+    r_pl, t_pl, ok_pl = refine_poses(src, tgt, r0, t0, PoseRefineConfig())
+    assert ok_pp.all() and ok_pl.all()
+    assert max(rotation_angle_of(a @ b.T) for a, b in zip(r_pl, r_pp)) > math.radians(0.1)
+    for s, a, b, c, d in zip(src, r_pp, t_pp, r_pl, t_pl):
+        m = np.asarray(s, np.float64).mean(0)
+        np.testing.assert_allclose(c @ m + d, a @ m + b, atol=1e-9)
+
+
+def test_point_to_plane_recovers_a_small_rotation_of_a_curved_surface():
+    """Point-to-plane ICP of a patch of a car's surface, turned by 3° about x and moved, onto the
+    whole surface returns the known pose."""
+    from scipy.spatial import cKDTree
+
+    from kittishape.methods.registration import point_to_plane, surface_normals
+
+    car = generate_car(4)
+    full = ground_truth_points(car, 4096, 5).astype(np.float64)
+    patch = full[full[:, 1] > 0.02]  # one side, as a lidar sees it
+    r_true = euler_to_matrix(np.radians(np.array([3.0, -1.0, 2.0])))
+    t_true = np.array([0.01, -0.005, 0.008])
+    seen = (patch - t_true) @ r_true  # canonical = r_true · seen + t_true
+    tree = cKDTree(full)
+    r, t = point_to_plane(seen, tree, surface_normals(tree, 12), np.eye(3), np.zeros(3),
+                          PoseRefineConfig(plane_keep=1.0))
+    assert np.degrees(rotation_angle_of(r @ r_true.T)) < 0.5
+    np.testing.assert_allclose(t, t_true, atol=5e-3)
+
+
+def rotation_angle_of(m: np.ndarray) -> float:
+    return math.acos(min(1.0, max(-1.0, (np.trace(m) - 1) / 2)))

@@ -17,7 +17,9 @@ worse on the real meshes and on real KITTI while the yaw got better everywhere
 included. Corrections beyond ``max_rot_deg`` / ``max_shift`` are refused (the T-Net's pose is
 kept): ICP onto a wrong shape can slide. A one-sided crop barely turns in roll and pitch under
 point-to-point ICP, so a tilted input is registered from a grid of roll / pitch starts too
-(``tilt_starts``), the end closest to the completion kept (:func:`refine_poses`).
+(``tilt_starts``), the end closest to the completion kept, then turned by point-to-plane ICP
+(:func:`point_to_plane`), which slides along the body where point-to-point sticks
+(:func:`refine_poses`).
 
 :func:`refine_pose` is the reference (one object, NumPy and cKDTree); :func:`refine_poses` runs a
 batch through the C kernel ``_nn_native.icp`` where it is built (the same loop: the grid's exact
@@ -54,6 +56,13 @@ class PoseRefineConfig:
     # offsets too (degrees, about the crop's centre), and the end with the lowest residual kept
     tilt_starts: tuple[tuple[float, float], ...] = tuple(
         (r, p) for r in (-10.0, -5.0, 0.0, 5.0, 10.0) for p in (-5.0, 0.0, 5.0))
+    # … then point-to-plane ICP from the kept end (the completion's PCA normals): it slides
+    # along the body where point-to-point sticks
+    tilt_plane: bool = True
+    plane_iterations: int = 40
+    plane_keep: float = 0.9  # fraction of the closest pairs each point-to-plane step uses
+    plane_k: int = 12  # neighbours of a normal
+    plane_centre: bool = False  # False: the point-to-plane step turns the crop about its centroid
 
 
 def tilt_deg(rot: np.ndarray) -> float:
@@ -198,9 +207,57 @@ def refine_poses(sources: list[np.ndarray], targets: np.ndarray, rots: np.ndarra
         e = np.where(good, residual(rr, tt), np.inf)
         m = e < best_e
         best_r[m], best_t[m], best_ok[m], best_e[m] = rr[m], tt[m], True, e[m]
+    if cfg.tilt_plane:
+        for k, i in enumerate(idx):
+            if not best_ok[k]:
+                continue
+            rp, tp = point_to_plane(src[k], trees[k], surface_normals(trees[k], cfg.plane_k),
+                                    best_r[k], best_t[k], cfg)
+            if not cfg.plane_centre:  # the crop's centroid stays where point-to-point put it
+                c = src[k].mean(0)
+                tp = best_r[k] @ c + best_t[k] - rp @ c
+            rp, tp, good = _finish(rp[None], tp[None], r0[i:i + 1], t0[i:i + 1],
+                                   np.zeros(1, bool), np.ones(1, bool), replace(cfg, level=False))
+            if good[0]:
+                best_r[k], best_t[k] = rp[0], tp[0]
     r, t, ok = r.copy(), t.copy(), ok.copy()
     r[idx], t[idx], ok[idx] = best_r, best_t, best_ok
     return r, t, ok
+
+
+def surface_normals(tree: cKDTree, k: int) -> np.ndarray:
+    """(M, 3) unit normals of the points of ``tree`` (the smallest principal axis of each
+    point's k nearest; unoriented)."""
+    pts = tree.data
+    _, j = tree.query(pts, min(k, len(pts)))
+    nb = pts[j] - pts[j].mean(axis=1, keepdims=True)
+    _, vec = np.linalg.eigh(np.einsum("mki,mkj->mij", nb, nb))
+    return vec[:, :, 0]
+
+
+def point_to_plane(src: np.ndarray, tree: cKDTree, normals: np.ndarray, r: np.ndarray,
+                   t: np.ndarray, cfg: PoseRefineConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Trimmed point-to-plane ICP (Gauss-Newton on the linearised rotation) of ``src`` (N, 3)
+    onto the points of ``tree`` with ``normals`` (M, 3), from ``canonical = r · src + t``."""
+    r, t = np.array(r, np.float64), np.array(t, np.float64)
+    for _ in range(cfg.plane_iterations):
+        y = src @ r.T + t
+        d, j = tree.query(y)
+        m = d <= np.quantile(d, cfg.plane_keep)
+        y, q, n = y[m], tree.data[j[m]], normals[j[m]]
+        a = np.c_[np.cross(y, n), n]
+        if len(a) < 6:  # too few pairs to fix six unknowns
+            break
+        x = np.linalg.lstsq(a, ((q - y) * n).sum(1), rcond=None)[0]  # min-norm where singular
+        th = float(np.linalg.norm(x[:3]))
+        dr = np.eye(3)
+        if th > 1e-12:  # Rodrigues of the small rotation x[:3]
+            kx = np.cross(np.eye(3), x[:3] / th)
+            dr = np.eye(3) + math.sin(th) * kx + (1 - math.cos(th)) * kx @ kx
+        r, t = dr @ r, dr @ t + x[3:]
+        if th < 1e-7 and np.linalg.norm(x[3:]) < 1e-7:
+            break
+    return r, t
 
 
 def refine_poses_once(sources: list[np.ndarray], targets: np.ndarray, rots: np.ndarray,
