@@ -110,14 +110,14 @@ def train(stage, data, run_dir, steps, batch_size, lr, preset, kind, error, fram
     from kittishape.research.train import train as run_train
 
     slack = _slack(box_slack)
+    widths, fc = _widths(tnet_widths, "--tnet-widths"), _widths(tnet_fc, "--tnet-fc")
     init = stage_init(run_dir, stage, init)
     out = run_train(TrainConfig(data=str(data), run=str(run_dir), stage=stage, steps=steps,
                                 batch_size=batch_size, lr=lr, preset=preset, kind=kind,
                                 error=error, frames=frames, precision=precision, seed=seed,
                                 init=str(init) if init else None, device=device,
                                 until=until, box_slack=slack, paper_crop=paper_crop,
-                                tnet_widths=_widths(tnet_widths, "--tnet-widths"),
-                                align_fc=_widths(tnet_fc, "--tnet-fc")),
+                                tnet_widths=widths, align_fc=fc),
                     LossWeights(rot=rot_weight), quiet=quiet)
     click.echo(f"stage {stage} weights -> {out}")
 

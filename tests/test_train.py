@@ -179,3 +179,18 @@ def test_stage0_loss_is_stage1s_alignment_terms(tmp_path):
     for k, v in alone.items():
         assert float(v) > 0
         torch.testing.assert_close(v, full[k], rtol=1e-6, atol=1e-8)
+
+
+def test_train_cli_refuses_stage0_without_init_and_bad_widths(tmp_path):
+    """Stage 0 has nothing to fit new T-Nets into without --init; a bad width list is a usage
+    error: each one line, exit 2, no training started."""
+    from click.testing import CliRunner
+    from kittishape.cli.main import cli
+
+    run = tmp_path / "run"
+    res = CliRunner().invoke(cli, ["train", "--stage", "0", "--steps", "1", "--run", str(run)])
+    assert res.exit_code == 2 and "pass --init" in res.output
+    res = CliRunner().invoke(cli, ["train", "--stage", "0", "--steps", "1", "--run", str(run),
+                                   "--tnet-widths", "64,x"])
+    assert res.exit_code == 2 and "--tnet-widths" in res.output
+    assert not (run / "loss.csv").exists()

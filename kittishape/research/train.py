@@ -312,7 +312,11 @@ def _info(cfg: TrainConfig, w: LossWeights, step: int, seconds: float, dev, bf16
 
 def stage_init(run_dir: Path, stage: int, init: Path | None) -> Path | None:
     """The weights a stage starts from: ``init``, else for stages 2 and 3 the previous stage's
-    (UserError if it is not trained yet)."""
+    (UserError if it is not trained yet; stage 0 needs ``init``)."""
+    if init is None and stage == 0:
+        from kittishape.errors import UserError
+
+        raise UserError("stage 0 fits the alignment T-Nets into trained weights: pass --init")
     if init is None and stage > 1:
         init = Path(run_dir) / f"stage{stage - 1}.safetensors"
         if not init.is_file():
