@@ -112,22 +112,31 @@ def build_network(cfg: TrainConfig, dev: torch.device) -> TemporalCompletionNet:
     return net.train()
 
 
-def align_losses(net: TemporalCompletionNet, batch: dict, w: LossWeights
-                 ) -> dict[str, torch.Tensor]:
-    """Stage 0: the alignment T-Nets' terms of one frame (EMD of the aligned points, Huber on
-    the translation, the direct rotation loss), from the alignment alone."""
-    idx, rots, transs, aligned, _ = net.encoder.align(batch["partial"][:, 0])
-    aligned_gt = batch["aligned"][:, 0]
+def alignment_terms(idx: list[torch.Tensor], rots: list[torch.Tensor],
+                    transs: list[torch.Tensor], aligned: list[torch.Tensor], batch: dict, t: int,
+                    w: LossWeights) -> dict[str, torch.Tensor]:
+    """The alignment T-Nets' terms of frame ``t`` (EMD of the aligned points, Huber on the
+    translation, the direct rotation loss) from the encoder's per-resolution alignment
+    (:meth:`~kittishape.model.encoder.MultiResolutionEncoder.align`)."""
+    aligned_gt = batch["aligned"][:, t]
     emd = sum(w.emd_res_weights[i] * emd_corresponding(a, gather_points(aligned_gt, j)).mean()
               for i, (j, a) in enumerate(zip(idx, aligned)))
     terms = {"emd": w.alpha * emd,
-             "huber": sum(translation_huber(t, batch["trans"][:, 0], w.huber_delta).mean()
-                          for t in transs)}
+             "huber": sum(translation_huber(tr, batch["trans"][:, t], w.huber_delta).mean()
+                          for tr in transs)}
     if w.rot:
-        rot_gt = batch["rot"][:, 0].float()
+        rot_gt = batch["rot"][:, t].float()
         terms["rot"] = w.rot * sum(((r.float() - rot_gt) ** 2).sum(dim=(1, 2)).mean()
                                    for r in rots)
     return terms
+
+
+def align_losses(net: TemporalCompletionNet, batch: dict, w: LossWeights
+                 ) -> dict[str, torch.Tensor]:
+    """Stage 0: :func:`alignment_terms` of one frame from the alignment alone (no encoder,
+    decoder or refiner in the step)."""
+    idx, rots, transs, aligned, _ = net.encoder.align(batch["partial"][:, 0])
+    return alignment_terms(idx, rots, transs, aligned, batch, 0, w)
 
 
 def frame_losses(out, batch: dict, t: int, w: LossWeights,
@@ -136,18 +145,8 @@ def frame_losses(out, batch: dict, t: int, w: LossWeights,
     terms: dict[str, torch.Tensor] = {}
     gt = batch["gt"]
     if stage in (1, 3):
-        aligned_gt = batch["aligned"][:, t]
-        emd = 0.0
-        for i, (idx, a) in enumerate(zip(out.enc.idx, out.enc.aligned)):
-            emd = emd + w.emd_res_weights[i] * emd_corresponding(
-                a, gather_points(aligned_gt, idx)).mean()
-        terms["emd"] = w.alpha * emd
-        terms["huber"] = sum(translation_huber(tr, batch["trans"][:, t], w.huber_delta).mean()
-                             for tr in out.enc.trans)
-        if w.rot:
-            rot_gt = batch["rot"][:, t].float()
-            terms["rot"] = w.rot * sum(((r.float() - rot_gt) ** 2).sum(dim=(1, 2)).mean()
-                                       for r in out.enc.rot)
+        enc = out.enc
+        terms.update(alignment_terms(enc.idx, enc.rot, enc.trans, enc.aligned, batch, t, w))
         terms["cd_r"] = w.beta * chamfer_distance(out.coarse, gt).mean()
         terms["feat_reg"] = w.feat_reg * sum(orthogonality_penalty(m).mean()
                                              for m in out.enc.feat_transforms)

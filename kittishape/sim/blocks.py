@@ -19,7 +19,14 @@ from collections.abc import Callable
 import numpy as np
 
 from kittishape.errors import UserError
-from kittishape.sim.shapes import CarMesh, box_mesh, cylinder_y, generate_car, sample_dims
+from kittishape.sim.shapes import (
+    CarMesh,
+    box_mesh,
+    cylinder_y,
+    generate_car,
+    merge_parts,
+    sample_dims,
+)
 
 GENERATOR = "blocks"
 GENERATORS = ("procedural", GENERATOR)  # the training cars' generator, and this one
@@ -135,9 +142,7 @@ def generate_block_car(seed: int, dims: tuple[float, float, float] | None = None
                                min(z_s + rng.uniform(0.04, 0.10) * h, top))))
         kinds.append(3)
 
-    offs = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
-    vertices = np.concatenate([v for v, _ in parts])
-    triangles = np.concatenate([t + o for (_, t), o in zip(parts, offs)]).astype(np.int32)
+    vertices, triangles = merge_parts([v for v, _ in parts], [t for _, t in parts])
     part = np.concatenate([np.full(len(t), k, np.int8) for (_, t), k in zip(parts, kinds)])
     n = np.cross(vertices[triangles[:, 1]] - vertices[triangles[:, 0]],
                  vertices[triangles[:, 2]] - vertices[triangles[:, 0]])

@@ -236,9 +236,7 @@ def generate_car(seed: int, dims: tuple[float, float, float] | None = None,
             parts_v.append(v)
             parts_t.append(t)
             kinds.append(np.full(len(t), 3, np.int8))
-    offs = np.cumsum([0] + [len(v) for v in parts_v[:-1]])
-    vertices = np.concatenate(parts_v)
-    triangles = np.concatenate([t + o for t, o in zip(parts_t, offs)]).astype(np.int32)
+    vertices, triangles = merge_parts(parts_v, parts_t)
     glass = np.zeros(len(triangles), bool)
     glass[:len(body_t)] = body_glass
     return CarMesh(vertices, triangles, np.concatenate(kinds), (l, w, h), style, seed, glass)
@@ -316,6 +314,15 @@ def sample_surface(v: np.ndarray, t: np.ndarray, n: int, rng: np.random.Generato
     s1 = np.sqrt(r1)
     a, b, c = v[t[tri, 0]], v[t[tri, 1]], v[t[tri, 2]]
     return (1 - s1)[:, None] * a + (s1 * (1 - r2))[:, None] * b + (s1 * r2)[:, None] * c
+
+
+def merge_parts(vertices: list[np.ndarray], triangles: list[np.ndarray]
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """One mesh of parts: (V, 3) vertices and (T, 3) int32 triangles, each part's indices
+    offset by the vertices before it (parts keep their order)."""
+    offs = np.cumsum([0] + [len(v) for v in vertices[:-1]])
+    return (np.concatenate(vertices),
+            np.concatenate([t + o for t, o in zip(triangles, offs)]).astype(np.int32))
 
 
 def ground_truth_points(car: CarMesh, n: int = 2048, seed: int = 0) -> np.ndarray:
