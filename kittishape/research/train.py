@@ -102,7 +102,8 @@ def build_network(cfg: TrainConfig, dev: torch.device) -> TemporalCompletionNet:
     else:
         net = TemporalCompletionNet(PRESETS[cfg.preset] if cfg.preset in PRESETS
                                     else ModelConfig()).to(dev)
-    changed = any(tuple(getattr(net.cfg, k) or ()) != tuple(v) for k, v in new_tnets.items())
+    now = {"tnet_widths": net.cfg.tnet_widths, "align_fc": net.cfg.align_fc or net.cfg.tnet_fc}
+    changed = any(tuple(now[k]) != tuple(v) for k, v in new_tnets.items())
     if changed:
         wide = TemporalCompletionNet(replace(net.cfg, **new_tnets)).to(dev)
         keep = {k: v for k, v in net.state_dict().items() if not k.startswith(ALIGN_PREFIX)}
