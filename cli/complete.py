@@ -101,6 +101,11 @@ def _frames(_ctx, _param, value: str | None) -> tuple[int, int] | None:
               "the tracker's and the registration's headings; with --offline, smooth each "
               "tracklet's boxes forward and backward (docs/design.md, 'The pose gate'). "
               "--no-pose-gate: the registration's box as it is.")
+@click.option("--box-extent/--no-box-extent", default=True, show_default=True,
+              help="Grow each refined box's ends out to the car's points in the scan along its "
+              "heading (a van in a car-sized box), its length the tracklet's median "
+              "(docs/design.md, 'The boxes' length'); the length goes in frames.csv's ref_l. "
+              "--no-box-extent: the tracker's length and the alignment's centre.")
 @click.option("--workers", type=click.IntRange(1), default=1, show_default=True,
               help="Run sequences in parallel on a Dask LocalCluster of this many processes "
                    "(1: serial, no Dask); at most one per core and as many as the memory holds "
@@ -119,7 +124,7 @@ def _frames(_ctx, _param, value: str | None) -> tuple[int, int] | None:
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar, notes or tables.")
 def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, min_score, frames,
              classes, n_points, margin, ground, min_points, max_gap, precision, offline,
-             pose_refine, pose_gate, workers, scheduler, group_frames, strict, overwrite, seed,
+             pose_refine, pose_gate, box_extent, workers, scheduler, group_frames, strict, overwrite, seed,
              quiet) -> None:
     """Complete every tracked car of one or many sequences, frame by frame.
 
@@ -138,6 +143,7 @@ def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, mi
         sequences_of,
     )
     from kittishape.run.config import PipelineConfig
+    from kittishape.tracking.extent import ExtentConfig
     from kittishape.tracking.frames import CropConfig
 
     root = root or settings.root()
@@ -158,6 +164,7 @@ def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, mi
         frames=frames, seed=seed, classes=tuple(classes), max_gap=max_gap, n_out=2048,
         precision=precision, offline=offline, pose_refine=pose_refine, pose_gate=pose_gate,
         crop=CropConfig(margin=margin, ground=ground, min_points=min_points),
+        extent=ExtentConfig() if box_extent else None,
     )
     opts = BatchOptions(workers=workers, scheduler=scheduler, strict=strict, overwrite=overwrite,
                         quiet=quiet, group_frames=group_frames)

@@ -143,7 +143,9 @@ class RunData:
             return None
         vals = (row.ref_x, row.ref_y, row.ref_z, row.ref_ry) if refined else (
             row.x, row.y, row.z, row.ry)
-        tr = TrackRow(int(row.frame), int(row.track_id), "Car", row.h, row.w, row.l, *vals)
+        length = getattr(row, "ref_l", math.nan) if refined else math.nan
+        tr = TrackRow(int(row.frame), int(row.track_id), "Car", row.h, row.w,
+                      length if np.isfinite(length) else row.l, *vals)
         return object_to_velo(tr, seq.calib)
 
 

@@ -97,7 +97,9 @@ def _place(m: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 def _box_cols(r: dict[str, str], refined: bool) -> list[float]:
     keys = ("ref_x", "ref_y", "ref_z", "ref_ry") if refined else ("x", "y", "z", "ry")
-    return [num(r["h"]), num(r["w"]), num(r["l"]), *(num(r[k]) for k in keys)]
+    length = num(r.get("ref_l", "")) if refined else math.nan  # older runs: the tracker's
+    return [num(r["h"]), num(r["w"]), length if math.isfinite(length) else num(r["l"]),
+            *(num(r[k]) for k in keys)]
 
 
 def export_runs(seq_dirs: list[Path], fmt: str, out: Path, min_quality: float | None = None,
@@ -258,7 +260,7 @@ def _export_tracklet(seq_dir: Path, key: str, rows: list[dict[str, str]],
                 score=None, **t_paths)
     for k in ("h", "w", "l"):
         trec[k] = num(trow[k])
-    for k in ("x", "y", "z", "ry", "ref_x", "ref_y", "ref_z", "ref_ry"):
+    for k in ("x", "y", "z", "ry", "ref_x", "ref_y", "ref_z", "ref_ry", "ref_l"):
         trec[k] = None
     manifest.append(trec)
     summary.tracklets += 1
@@ -270,6 +272,6 @@ def _manifest_row(kind: str, seq: str, r: dict[str, str], q: dict) -> dict:
            "n_points": int(float(r["n_points"])), "score": num(r.get("score", "")),
            "quality": q.get("quality"), "expected_cd_x1e4": q.get("expected_cd_x1e4"),
            "path": "", "box_path": "", "mesh_path": ""}
-    for k in ("h", "w", "l", "x", "y", "z", "ry", "ref_x", "ref_y", "ref_z", "ref_ry"):
+    for k in ("h", "w", "l", "x", "y", "z", "ry", "ref_x", "ref_y", "ref_z", "ref_ry", "ref_l"):
         row[k] = num(r.get(k, ""))
     return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()}

@@ -116,15 +116,17 @@ def yaw_error_deg(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return np.degrees(np.abs(d)), flip
 
 
-def box_errors(m: pd.DataFrame, x: str, y: str, z: str, ry: str) -> pd.DataFrame:
+def box_errors(m: pd.DataFrame, x: str, y: str, z: str, ry: str, length: str = "l"
+               ) -> pd.DataFrame:
     """Per matched row, the errors of the box in columns ``x, y, z, ry`` (KITTI bottom centre;
-    the tracker's h, w, l) against its label: :data:`ERRORS` and ``flip``."""
+    the tracker's h, w and the length in column ``length``) against its label: :data:`ERRORS`
+    and ``flip``."""
     yc = m[y] - m["h"] / 2
     dx, dy, dz = m[x] - m.gt_x, yc - m.gt_yc, m[z] - m.gt_z
     yaw, flip = yaw_error_deg(m[ry], m.gt_ry)
     return pd.DataFrame({
         "centre_m": np.sqrt(dx**2 + dy**2 + dz**2), "bev_m": np.sqrt(dx**2 + dz**2),
-        "yaw_deg": yaw, "flip": flip, "l_m": (m["l"] - m.gt_l).abs(),
+        "yaw_deg": yaw, "flip": flip, "l_m": (m[length] - m.gt_l).abs(),
         "w_m": (m["w"] - m.gt_w).abs(), "h_m": (m["h"] - m.gt_h).abs()}, index=m.index)
 
 
@@ -173,7 +175,10 @@ def score_runs(root: Path, runs: dict[str, Path], seqs: list[int], max_dist: flo
 
 def _records(m: pd.DataFrame, seq: int, source: str, cols: tuple[str, str, str, str]
              ) -> pd.DataFrame:
-    e = box_errors(m, *cols)
+    # a refined box's own length where the run wrote it (older runs: the tracker's); the box
+    # before the gate shares it (the length hardly depends on the centre: tracking/extent.py)
+    length = "ref_l" if source != TRACKER and "ref_l" in m and m.ref_l.notna().all() else "l"
+    e = box_errors(m, *cols, length=length)
     keep = m[["tracklet", "frame", "gt_id", "gt_type", "n_points", "range_m"]]
     out = pd.concat([keep, e], axis=1).reset_index(drop=True)
     out.insert(0, "source", source)

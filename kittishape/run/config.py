@@ -16,6 +16,7 @@ from kittishape.formats.kitti import TrackRow
 from kittishape.methods import CompletionMethod, capabilities, make_method, method_class
 from kittishape.methods import with_capability as _with
 from kittishape.tracking.frames import CropConfig
+from kittishape.tracking.extent import ExtentConfig
 
 AB3DMOT_CAR_THRESHOLD = 3.24  # AB3DMOT's own Car score threshold (PointRCNN detections)
 
@@ -44,6 +45,9 @@ class PipelineConfig:
     pose_gate: bool = True  # temporal: the refined box moved from the tracker's as far as the
     # evidence allows (kittishape.methods.pose_gate; offline: the tracklet smoothed)
     crop: CropConfig = field(default_factory=CropConfig)
+    # each refined box's ends moved out to the scan's points along its heading, its length the
+    # tracklet's (kittishape.tracking.extent); None: the tracker's length, the alignment's centre
+    extent: ExtentConfig | None = field(default_factory=ExtentConfig)
 
     def identity(self, weights_sha256: str | None = None) -> dict[str, Any]:
         """The settings two runs into the same folder must share.

@@ -40,6 +40,7 @@ from kittishape.run.records import record, write_output
 from kittishape.run.results import ResultsFolder, RunSummary
 from kittishape.run.scoring import TrackletScores
 from kittishape.run.tables import write_tables
+from kittishape.tracking.extent import TrackletLengths, measure_spans
 from kittishape.tracking.frames import NormalisedFrame, crop_boxes, degenerate, normalise_crop
 from kittishape.tracking.tracklets import Tracklet, build_tracklets, repeated_rows
 
@@ -189,6 +190,7 @@ class CompletionPipeline:
         """
         t0 = time.perf_counter()
         self.timings = defaultdict(float)
+        self.lengths: dict[str, TrackletLengths] = {}  # by tracklet: its frames' car lengths
         by_frame, records, last_frame = self._index_frames(tracklets)
         method = self.method
         states = {t.key: method.new_state(_seed_of(self.cfg.seed, self.seq.seq, t.key))
@@ -389,10 +391,18 @@ class CompletionPipeline:
                 boxes.append((tl, row, mine))
             elif write and mine:
                 records[tl.key].append(record(tl, row, "bad_box", 0, why))
-        crops = crop_boxes(scan, [row for _, row, _ in boxes], self.seq.calib, cfg.crop)
-        for (tl, row, mine), crop in zip(boxes, crops):
+        rows = [row for _, row, _ in boxes]
+        crops = crop_boxes(scan, rows, self.seq.calib, cfg.crop)
+        spans = (measure_spans(scan, rows, self.seq.calib, cfg.extent) if cfg.extent
+                 else [None] * len(rows))
+        for (tl, row, mine), crop, span in zip(boxes, crops, spans):
             rng = np.random.default_rng(_seed_of(cfg.seed, self.seq.seq, tl.key, frame))
             nf = normalise_crop(crop, row, cfg.crop, tl.key, rng)
+            if span is not None:  # this thread alone touches the lengths, in frame order
+                lengths = self.lengths.setdefault(tl.key, TrackletLengths(cfg.extent))
+                lengths.add(frame, span, nf.n_observed)
+                nf.span = span
+                nf.length = lengths.length(frame, causal=self.method.passes == 1)
             if len(nf.points):
                 ready.append((tl, nf, mine))
             elif write and mine:
@@ -429,7 +439,7 @@ class CompletionPipeline:
         t = time.perf_counter()
         for tl, nf, comp in done:
             rec, points, observed = write_output(self.folder.track_dir(tl), tl, nf, comp,
-                                                 self.seq.calib, ego)
+                                                 self.seq.calib, ego, self.cfg.extent)
             records[tl.key].append(rec)
             figs.append(shard[tl.key].submit(self._score, scores[tl.key], rec, points,
                                              observed, comp.points, nf.scale, tl))

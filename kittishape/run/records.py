@@ -23,12 +23,13 @@ from kittishape.formats.kitti import Calib, TrackRow
 from kittishape.formats.ply import write_ply
 from kittishape.geometry.boxes import matrix_to_rotvec, rect_pose_to_box
 from kittishape.methods import Completion
+from kittishape.tracking.extent import ExtentConfig, extend_box
 from kittishape.tracking.frames import NormalisedFrame
 from kittishape.tracking.tracklets import Tracklet
 
 FRAME_COLUMNS = [
     "track_id", "tracklet", "type", "frame", "status", "n_points", "score", "h", "w", "l", "x",
-    "y", "z", "ry", "ref_x", "ref_y", "ref_z", "ref_ry", "align_rx", "align_ry", "align_rz",
+    "y", "z", "ry", "ref_x", "ref_y", "ref_z", "ref_ry", "ref_l", "align_rx", "align_ry", "align_rz",
     "align_tx", "align_ty", "align_tz", "cd_gt_x1e4", "ply", "ply_velo", "reason",
     "net_x", "net_y", "net_z", "net_ry", "gate",
     "quality", "expected_cd_x1e4",  # kittishape fuse puts them on the records (products/)
@@ -42,7 +43,7 @@ def record(tl: Tracklet, r: TrackRow, status: str, n: int, reason: str = "") -> 
         "track_id": tl.track_id, "tracklet": tl.key, "type": r.type, "frame": r.frame,
         "status": status, "n_points": n, "score": r.score, "h": r.h, "w": r.w, "l": r.l,
         "x": r.x, "y": r.y, "z": r.z, "ry": r.ry, "ref_x": math.nan, "ref_y": math.nan,
-        "ref_z": math.nan, "ref_ry": math.nan,
+        "ref_z": math.nan, "ref_ry": math.nan, "ref_l": math.nan,
         **{f"align_{c}": math.nan for c in ("rx", "ry", "rz", "tx", "ty", "tz")},
         "cd_gt_x1e4": math.nan, "ply": "", "ply_velo": "", "reason": reason,
         "net_x": math.nan, "net_y": math.nan, "net_z": math.nan, "net_ry": math.nan,
@@ -51,9 +52,11 @@ def record(tl: Tracklet, r: TrackRow, status: str, n: int, reason: str = "") -> 
 
 
 def write_output(track_dir: Path, tl: Tracklet, nf: NormalisedFrame, comp: Completion,
-                 calib: Calib, ego: np.ndarray | None) -> tuple[dict, np.ndarray, np.ndarray]:
+                 calib: Calib, ego: np.ndarray | None, extent: ExtentConfig | None = None
+                 ) -> tuple[dict, np.ndarray, np.ndarray]:
     """Write a completed frame's PLYs into ``track_dir``; returns its record and the float32
-    points of the output and the observed crop (what the PLYs hold)."""
+    points of the output and the observed crop (what the PLYs hold). ``extent``: the refined
+    boxes grow to the scan's points (:func:`refined_box`)."""
     d = track_dir
     name = f"{nf.frame:06d}"
     points = np.ascontiguousarray(comp.points, dtype="<f4")
@@ -67,10 +70,11 @@ def write_output(track_dir: Path, tl: Tracklet, nf: NormalisedFrame, comp: Compl
         world = velo @ ego[nf.frame, :3, :3].T + ego[nf.frame, :3, 3]
         write_ply(d / f"{name}_world.ply", world, ("kittishape world frame (oxts)",))
     rec = record(tl, nf.row, "ok", nf.n_observed)
-    rec.update(refined_box(nf, comp, calib))
+    rec.update(refined_box(nf, comp, calib, extent))
     if comp.network_pose is not None:  # the method's own box, before its gate
         own = Completion(comp.points[:0], *comp.network_pose)
-        rec.update({f"net_{k[4:]}": v for k, v in refined_box(nf, own, calib).items()})
+        net = refined_box(nf, own, calib, extent)
+        rec.update({f"net_{k[4:]}": net[k] for k in ("ref_x", "ref_y", "ref_z", "ref_ry")})
     rec["gate"] = comp.decision
     rv = matrix_to_rotvec(comp.rotation)
     for k, axis in enumerate("xyz"):
@@ -81,11 +85,20 @@ def write_output(track_dir: Path, tl: Tracklet, nf: NormalisedFrame, comp: Compl
     return rec, points, observed
 
 
-def refined_box(nf: NormalisedFrame, comp: Completion, calib: Calib) -> dict:
-    """Tracker box composed with the inverse of the predicted alignment (camera coords)."""
+def refined_box(nf: NormalisedFrame, comp: Completion, calib: Calib,
+                extent: ExtentConfig | None = None) -> dict:
+    """Tracker box composed with the inverse of the predicted alignment (camera coords), its
+    ends then moved out to the scan's points where ``extent`` is given and the frame measured
+    them (:func:`kittishape.tracking.extent.extend_box`): ``ref_x, ref_y, ref_z, ref_ry,
+    ref_l``."""
     inv = np.eye(4)
     inv[:3, :3] = comp.rotation.T
     inv[:3, 3] = -nf.scale * (comp.rotation.T @ comp.translation)
+    length = nf.row.l
+    if extent is not None and nf.span is not None:
+        shift, length = extend_box(nf.span, nf.row, float(inv[0, 3]), nf.n_observed, nf.length,
+                                   extent)
+        inv[:3, 3] += shift * inv[:3, 0]  # along the refined heading
     rect_pose = calib.velo_to_rect @ nf.obj_to_velo @ inv
     x, yc, z, ry = rect_pose_to_box(rect_pose)
-    return {"ref_x": x, "ref_y": yc + nf.row.h / 2, "ref_z": z, "ref_ry": ry}
+    return {"ref_x": x, "ref_y": yc + nf.row.h / 2, "ref_z": z, "ref_ry": ry, "ref_l": length}

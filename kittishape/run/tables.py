@@ -62,8 +62,10 @@ def write_tables(folder: ResultsFolder, tracklets: list[Tracklet]) -> int:
         if r["status"] != "ok":
             continue
         score = r.get("score")
+        length = r.get("ref_l", math.nan)
         row = TrackRow(int(r["frame"]), int(r["track_id"]), str(r["type"]), r["h"], r["w"],
-                       r["l"], r["ref_x"], r["ref_y"], r["ref_z"], r["ref_ry"],
+                       length if math.isfinite(length) else r["l"], r["ref_x"], r["ref_y"],
+                       r["ref_z"], r["ref_ry"],
                        score if score is not None and math.isfinite(score) else 1.0)
         lines.append(format_track_line(row, with_score=True))
     atomic_write_text(out_dir / "refined_tracks.txt", "\n".join(lines) + "\n")

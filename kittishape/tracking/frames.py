@@ -16,6 +16,7 @@ import numpy as np
 from kittishape.formats.kitti import Calib, TrackRow
 from kittishape.geometry.boxes import box_diagonal, object_to_velo, points_in_box, transform
 from kittishape.neighbours.xy import native_within_xy, within_xy
+from kittishape.tracking.extent import Span
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,8 @@ class NormalisedFrame:
         observed: (n, 3) float32, the crop's distinct points in the normalised frame.
         obj_to_velo: (4, 4) float64, metric object frame → velodyne.
         scale: box diagonal in metres (normalised = metric / scale).
+        span: where the car's points run along the heading (:mod:`kittishape.tracking.extent`),
+            and ``length``: its tracklet's length so far; None where the run does not measure.
     """
 
     tracklet: str
@@ -45,6 +48,8 @@ class NormalisedFrame:
     observed: np.ndarray
     obj_to_velo: np.ndarray
     scale: float
+    span: Span | None = None
+    length: float | None = None
 
     @property
     def frame(self) -> int:
