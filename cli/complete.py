@@ -124,8 +124,8 @@ def _frames(_ctx, _param, value: str | None) -> tuple[int, int] | None:
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar, notes or tables.")
 def complete(seq_spec, root, split, tracks, out, method, weights, batch_size, min_score, frames,
              classes, n_points, margin, ground, min_points, max_gap, precision, offline,
-             pose_refine, pose_gate, box_extent, workers, scheduler, group_frames, strict, overwrite, seed,
-             quiet) -> None:
+             pose_refine, pose_gate, box_extent, workers, scheduler, group_frames, strict,
+             overwrite, seed, quiet) -> None:
     """Complete every tracked car of one or many sequences, frame by frame.
 
     Writes OUT/SSSS/TTTT/FFFFFF.ply (normalised canonical frame), FFFFFF_velo.ply (velodyne

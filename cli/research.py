@@ -338,12 +338,15 @@ def evaluate_boxes(real_root, tracks, seq_spec, methods, runs, out, max_dist, mi
                    "too.")
 @click.option("--out", type=click.Path(path_type=Path), default=Path("results/evaluate-crops"),
               show_default=True, help="Folder for the tables.")
+@click.option("--box-extent/--no-box-extent", default=True, show_default=True,
+              help="The kitti cases' refined boxes grow to the scan's points, as complete's "
+                   "(--box-extent there).")
 @click.option("--batch-size", type=click.IntRange(1), default=64, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--overwrite", is_flag=True, help="Replace the tables.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress, notes or tables.")
-def evaluate_crops(real_root, seq_spec, draws, errors, methods, out, batch_size, seed,
-                   overwrite, quiet) -> None:
+def evaluate_crops(real_root, seq_spec, draws, errors, methods, out, box_extent, batch_size,
+                   seed, overwrite, quiet) -> None:
     """Real crops with known truth: every labelled Car / Van box of real sequences seen
     through boxes of an error model, completed and refined, scored against the label box by
     crop points. Writes crops_tables.csv / .md and crops_records.csv."""
@@ -351,6 +354,7 @@ def evaluate_crops(real_root, seq_spec, draws, errors, methods, out, batch_size,
     from kittishape.research.eval_real_crops import evaluate_crops as run
     from kittishape.research.eval_real_crops import label_sequences
     from kittishape.run.batch import parse_seqs
+    from kittishape.tracking.extent import ExtentConfig
 
     if not (real_root / "training").is_dir():
         raise UserError(f"no 'training' folder under {real_root}")
@@ -361,7 +365,7 @@ def evaluate_crops(real_root, seq_spec, draws, errors, methods, out, batch_size,
             progress.note(msg)
 
     got = run(real_root, out, seqs, methods, draws, errors, seed, batch_size, overwrite,
-              quiet, note)
+              quiet, note, extent=ExtentConfig() if box_extent else None)
     if not quiet:
         click.echo(got["markdown"])
     click.echo(f"tables -> {out}")

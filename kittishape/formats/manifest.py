@@ -15,8 +15,8 @@ from kittishape.formats.atomic import atomic_write_bytes, atomic_write_text
 from kittishape.formats.table import to_csv
 
 COLUMNS = ["kind", "sequence", "track_id", "tracklet", "frame", "status", "n_points", "score",
-           "h", "w", "l", "x", "y", "z", "ry", "ref_x", "ref_y", "ref_z", "ref_ry", "ref_l", "quality",
-           "expected_cd_x1e4", "path", "box_path", "mesh_path"]
+           "h", "w", "l", "x", "y", "z", "ry", "ref_x", "ref_y", "ref_z", "ref_ry", "ref_l",
+           "quality", "expected_cd_x1e4", "path", "box_path", "mesh_path"]
 
 
 def write_manifest(folder: Path, rows: Sequence[Mapping]) -> list[Path]:

@@ -45,6 +45,7 @@ from kittishape.research.eval_boxes import (
 )
 from kittishape.sim.pose_error import draw_disturbance
 from kittishape.sim.tracker import TrackerNoise, simulate_tracks
+from kittishape.tracking.extent import ExtentConfig, TrackletLengths, grown_box, measure_spans
 from kittishape.tracking.frames import CropConfig, NormalisedFrame
 
 MODELS = ("kitti", "paper")
@@ -143,12 +144,14 @@ def _cases(labels: list[TrackRow], n_points: dict[tuple[int, int], int], models:
 
 def run_protocol(root: Path, seqs: list[int], specs: list[str], draws: int = 20,
                  models: tuple[str, ...] = MODELS, seed: int = 0, batch_size: int = 64,
-                 note: Callable[[str], None] | None = None, quiet: bool = True
-                 ) -> pd.DataFrame:
+                 note: Callable[[str], None] | None = None, quiet: bool = True,
+                 extent: ExtentConfig | None = ExtentConfig()) -> pd.DataFrame:
     """Every method spec (``NAME[:VARIANT…]``) on every case of every sequence: one record
     per box and source (``perturbed box``, each spec, and a gated spec's network box before
     its gate, ``SPEC (no gate)``: the gate does not change what the network computes, so one
-    run scores both)."""
+    run scores both). ``extent``: the refined boxes of the ``kitti`` cases grow to the scan's
+    points as ``complete``'s do (:mod:`kittishape.tracking.extent`); the ``paper`` cases
+    disturb the crop, not the box, so their box has nothing to grow to."""
     from kittishape import progress
     from kittishape.datasets.kitti_tracking import KittiTrackingSequence
     from kittishape.research.evaluate import eval_method
@@ -181,13 +184,15 @@ def run_protocol(root: Path, seqs: list[int], specs: list[str], draws: int = 20,
         first = True
         for spec, method in methods.items():
             states = {c.key: method.new_state(_seed(seed, seq, spec, c.key)) for c in cases}
+            lengths: dict[str, TrackletLengths] = {}
+            causal = method.passes == 1
             for p in range(method.passes):
                 last = p == method.passes - 1
                 label = f"{seq:04d} {spec}" + (f" (pass {p + 1})" if method.passes > 1 else "")
                 with progress.bar(frames, label=label, quiet=quiet) as bar:
                     for frame in bar:
                         ready = _frames(sq, frame, by_frame[frame], crop, seed, seq,
-                                        crop_boxes, normalise_crop)
+                                        crop_boxes, normalise_crop, extent, lengths, causal)
                         for i in range(0, len(ready), batch_size):
                             chunk = ready[i:i + batch_size]
                             comps = method.step([states[c.key] for c, _ in chunk],
@@ -206,11 +211,11 @@ def run_protocol(root: Path, seqs: list[int], specs: list[str], draws: int = 20,
                                                           c.truth[frame])})
                                 recs.append({**base, "source": spec, "decision": comp.decision,
                                              **_score(sq, nf, comp.rotation, comp.translation,
-                                                      c.truth[frame])})
+                                                      c.truth[frame], extent)})
                                 if comp.network_pose is not None:  # the same network, ungated
                                     recs.append({**base, "source": spec + NO_GATE,
                                                  **_score(sq, nf, *comp.network_pose,
-                                                          c.truth[frame])})
+                                                          c.truth[frame], extent)})
                 if not last:
                     method.next_pass(list(states.values()))
             first = False
@@ -220,14 +225,25 @@ def run_protocol(root: Path, seqs: list[int], specs: list[str], draws: int = 20,
 
 
 def _frames(sq, frame: int, items: list[tuple[Case, TrackRow]], crop: CropConfig, seed: int,
-            seq: int, crop_boxes, normalise_crop) -> list[tuple[Case, NormalisedFrame]]:
+            seq: int, crop_boxes, normalise_crop, extent: ExtentConfig | None = None,
+            lengths: dict[str, TrackletLengths] | None = None, causal: bool = True
+            ) -> list[tuple[Case, NormalisedFrame]]:
     """One frame's boxes cut out of its scan (the paper's cases disturbed), those with
-    enough points."""
-    crops = crop_boxes(sq.scan(frame), [r for _, r in items], sq.calib, crop)
+    enough points; with ``extent``, the ``kitti`` cases' spans measured and their tracklets'
+    lengths (``lengths``, by case) kept up to date, as the pipeline does."""
+    scan = sq.scan(frame)
+    rows = [r for _, r in items]
+    crops = crop_boxes(scan, rows, sq.calib, crop)
+    spans = (measure_spans(scan, rows, sq.calib, extent) if extent is not None
+             else [None] * len(rows))
     out = []
-    for (c, r), cr in zip(items, crops):
+    for (c, r), cr, span in zip(items, crops, spans):
         nf = normalise_crop(cr, r, crop, c.key, np.random.default_rng(
             _seed(seed, seq, c.key, frame)))
+        if span is not None and c.model == "kitti" and lengths is not None:
+            tl = lengths.setdefault(c.key, TrackletLengths(extent))
+            tl.add(frame, span, nf.n_observed)
+            nf.span, nf.length = span, tl.length(frame, causal)
         if not len(nf.points):
             continue
         if c.model == "paper":
@@ -236,10 +252,11 @@ def _frames(sq, frame: int, items: list[tuple[Case, TrackRow]], crop: CropConfig
     return out
 
 
-def _score(sq, nf: NormalisedFrame, rot: np.ndarray, trans: np.ndarray, truth: TrackRow
-           ) -> dict[str, float]:
-    pose = sq.calib.velo_to_rect @ nf.obj_to_velo @ alignment_box(rot, trans, nf.scale)
-    return box_errors(pose, truth)
+def _score(sq, nf: NormalisedFrame, rot: np.ndarray, trans: np.ndarray, truth: TrackRow,
+           extent: ExtentConfig | None = None) -> dict[str, float]:
+    box, _ = grown_box(alignment_box(rot, trans, nf.scale), nf.span, nf.row, nf.n_observed,
+                       nf.length, extent)
+    return box_errors(sq.calib.velo_to_rect @ nf.obj_to_velo @ box, truth)
 
 
 def protocol_tables(records: pd.DataFrame) -> pd.DataFrame:
@@ -302,7 +319,8 @@ def label_sequences(root: Path, split: str = "training") -> list[int]:
 def evaluate_crops(root: Path, out: Path, seqs: list[int] | None, specs: tuple[str, ...],
                    draws: int = 20, models: tuple[str, ...] = MODELS, seed: int = 0,
                    batch_size: int = 64, overwrite: bool = False, quiet: bool = False,
-                   note: Callable[[str], None] | None = None) -> dict:
+                   note: Callable[[str], None] | None = None,
+                   extent: ExtentConfig | None = ExtentConfig()) -> dict:
     """The whole of ``evaluate-crops``: run the protocol, write :data:`OUTPUTS` into ``out``;
     returns ``records``, ``tables`` and ``markdown``."""
     from kittishape.errors import UserError
@@ -319,7 +337,7 @@ def evaluate_crops(root: Path, out: Path, seqs: list[int] | None, specs: tuple[s
         raise UserError(f"sequence {missing[0]:04d} has no scans or label_02 file under {root}"
                         if missing else f"no sequence under {root} has scans and label_02")
     records = run_protocol(root, seqs, list(specs), draws, tuple(models), seed, batch_size,
-                           note, quiet)
+                           note, quiet, extent)
     tables = protocol_tables(records)
     md = markdown_protocol(tables)
     out.mkdir(parents=True, exist_ok=True)

@@ -15,8 +15,8 @@ from kittishape.errors import UserError
 from kittishape.formats.kitti import TrackRow
 from kittishape.methods import CompletionMethod, capabilities, make_method, method_class
 from kittishape.methods import with_capability as _with
-from kittishape.tracking.frames import CropConfig
 from kittishape.tracking.extent import ExtentConfig
+from kittishape.tracking.frames import CropConfig
 
 AB3DMOT_CAR_THRESHOLD = 3.24  # AB3DMOT's own Car score threshold (PointRCNN detections)
 

@@ -21,16 +21,17 @@ import numpy as np
 
 from kittishape.formats.kitti import Calib, TrackRow
 from kittishape.formats.ply import write_ply
+from kittishape.geometry.alignment import alignment_box
 from kittishape.geometry.boxes import matrix_to_rotvec, rect_pose_to_box
 from kittishape.methods import Completion
-from kittishape.tracking.extent import ExtentConfig, extend_box
+from kittishape.tracking.extent import ExtentConfig, grown_box
 from kittishape.tracking.frames import NormalisedFrame
 from kittishape.tracking.tracklets import Tracklet
 
 FRAME_COLUMNS = [
     "track_id", "tracklet", "type", "frame", "status", "n_points", "score", "h", "w", "l", "x",
-    "y", "z", "ry", "ref_x", "ref_y", "ref_z", "ref_ry", "ref_l", "align_rx", "align_ry", "align_rz",
-    "align_tx", "align_ty", "align_tz", "cd_gt_x1e4", "ply", "ply_velo", "reason",
+    "y", "z", "ry", "ref_x", "ref_y", "ref_z", "ref_ry", "ref_l", "align_rx", "align_ry",
+    "align_rz", "align_tx", "align_ty", "align_tz", "cd_gt_x1e4", "ply", "ply_velo", "reason",
     "net_x", "net_y", "net_z", "net_ry", "gate",
     "quality", "expected_cd_x1e4",  # kittishape fuse puts them on the records (products/)
 ]
@@ -89,16 +90,9 @@ def refined_box(nf: NormalisedFrame, comp: Completion, calib: Calib,
                 extent: ExtentConfig | None = None) -> dict:
     """Tracker box composed with the inverse of the predicted alignment (camera coords), its
     ends then moved out to the scan's points where ``extent`` is given and the frame measured
-    them (:func:`kittishape.tracking.extent.extend_box`): ``ref_x, ref_y, ref_z, ref_ry,
+    them (:func:`kittishape.tracking.extent.grown_box`): ``ref_x, ref_y, ref_z, ref_ry,
     ref_l``."""
-    inv = np.eye(4)
-    inv[:3, :3] = comp.rotation.T
-    inv[:3, 3] = -nf.scale * (comp.rotation.T @ comp.translation)
-    length = nf.row.l
-    if extent is not None and nf.span is not None:
-        shift, length = extend_box(nf.span, nf.row, float(inv[0, 3]), nf.n_observed, nf.length,
-                                   extent)
-        inv[:3, 3] += shift * inv[:3, 0]  # along the refined heading
-    rect_pose = calib.velo_to_rect @ nf.obj_to_velo @ inv
-    x, yc, z, ry = rect_pose_to_box(rect_pose)
+    box, length = grown_box(alignment_box(comp.rotation, comp.translation, nf.scale), nf.span,
+                            nf.row, nf.n_observed, nf.length, extent)
+    x, yc, z, ry = rect_pose_to_box(calib.velo_to_rect @ nf.obj_to_velo @ box)
     return {"ref_x": x, "ref_y": yc + nf.row.h / 2, "ref_z": z, "ref_ry": ry, "ref_l": length}

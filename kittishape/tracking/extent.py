@@ -12,7 +12,8 @@ crop ends short of the car.
 A car's length does not change along a tracklet: its length is the median of its frames' spans
 (hi − lo, the frames with at least ``dense`` crop points; online those seen so far, offline all),
 and a frame's box shorter than that grows at its far end (away from the sensor; the near end is
-the one in view) until it reaches it. The spans, not the tracker's lengths: a tracker whose box
+the one in view) until it reaches it; seen from beside, the flank shows both ends, and the frame's
+own span is the measure. The spans, not the tracker's lengths: a tracker whose box
 is too long in the near frames would lengthen the far ones too. A crop under ``min_points`` keeps
 the tracker's box, as the pose gate keeps it (:mod:`kittishape.methods.pose_gate`).
 
@@ -52,7 +53,8 @@ class Span:
     Attributes:
         lo, hi: the ends of the connected run of points through the box, x in the tracker box's
             frame (NaN: too few points inside the box to tell).
-        near: +1 where the sensor lies towards the box's +x end, −1 towards its −x end.
+        near: +1 where the sensor lies beyond the box's +x end (on its heading's line), −1
+            beyond its −x end, 0 beside the box (the flank in view shows both ends).
     """
 
     lo: float
@@ -108,7 +110,8 @@ def measure_spans(scan_xyz: np.ndarray, rows: list[TrackRow], calib: Calib,
         inv = np.linalg.inv(o2v)
         obj = transform(scan_xyz[idx, :3].astype(np.float64), inv)
         sensor_x = inv[0, 3]  # the velodyne origin in the object frame
-        out.append(span_of(band_along(obj, r, cfg), r, 1.0 if sensor_x >= 0 else -1.0, cfg))
+        near = float(np.sign(sensor_x)) if abs(sensor_x) > r.l / 2 else 0.0
+        out.append(span_of(band_along(obj, r, cfg), r, near, cfg))
     return out
 
 
@@ -151,7 +154,7 @@ def extend_box(span: Span, row: TrackRow, centre_x: float, n_points: int,
     grow_hi = float(np.clip(span.hi - (centre_x + half) - cfg.tolerance, 0.0, cfg.reach))
     grow_lo = float(np.clip((centre_x - half) - span.lo - cfg.tolerance, 0.0, cfg.reach))
     length = row.l + grow_hi + grow_lo
-    if tracklet_length is not None and tracklet_length > length:
+    if tracklet_length is not None and tracklet_length > length and span.near != 0:
         extra = min(tracklet_length - length, cfg.reach)
         if span.near > 0:  # the far end is the −x one
             grow_lo += extra
@@ -159,3 +162,18 @@ def extend_box(span: Span, row: TrackRow, centre_x: float, n_points: int,
             grow_hi += extra
         length += extra
     return (grow_hi - grow_lo) / 2, length
+
+
+def grown_box(box: np.ndarray, span: Span | None, row: TrackRow, n_points: int,
+              tracklet_length: float | None, cfg: ExtentConfig | None
+              ) -> tuple[np.ndarray, float]:
+    """A refined box (its (4, 4) pose in the tracker box's metric frame, as
+    :func:`kittishape.geometry.alignment.alignment_box` gives it) grown by :func:`extend_box`:
+    the pose moved along its own heading, and its length; unchanged (and ``row.l``) without a
+    ``span`` or ``cfg``."""
+    if cfg is None or span is None:
+        return box, row.l
+    shift, length = extend_box(span, row, float(box[0, 3]), n_points, tracklet_length, cfg)
+    out = box.copy()
+    out[:3, 3] += shift * box[:3, 0]
+    return out, length
