@@ -314,12 +314,23 @@ def test_bad_run_folders_are_one_line_exit_2(fused_run: Path, tmp_path: Path):
 
 # ---------------------------------------------------------------------------------- exports
 def _truth_pose(sim_root: Path, r: dict[str, str], refined: bool) -> np.ndarray:
-    """(4, 4) metric object frame → velodyne of a frames.csv box, from the calib."""
+    """(4, 4) metric object frame → velodyne of a frames.csv box (the refined one: its own
+    length and centre, grown to the scan's points), from the calib."""
     calib = read_calib(sim_root / "training" / "calib" / f"{SEQ:04d}.txt")
     k = ("ref_x", "ref_y", "ref_z", "ref_ry") if refined else ("x", "y", "z", "ry")
     row = TrackRow(int(r["frame"]), int(r["track_id"]), "Car", float(r["h"]), float(r["w"]),
-                   float(r["l"]), *(float(r[c]) for c in k))
+                   float(r["ref_l" if refined else "l"]), *(float(r[c]) for c in k))
     return object_to_velo(row, calib)
+
+
+def _shape_pose(sim_root: Path, r: dict[str, str]) -> np.ndarray:
+    """(4, 4) metric canonical frame → velodyne: the tracker box composed with the inverse
+    of the row's alignment (the shape's frame; the grown box only moves the box)."""
+    from kittishape.geometry.alignment import alignment_box
+    from kittishape.products.inputs import alignment
+
+    diag = math.sqrt(sum(float(r[k]) ** 2 for k in ("h", "w", "l")))
+    return _truth_pose(sim_root, r, False) @ alignment_box(*alignment(r), diag)
 
 
 @pytest.fixture(scope="module")
@@ -359,8 +370,7 @@ def test_ply_and_obj_exports_read_back_with_open3d(fused_run, exports, sim_root)
     r = ok[len(ok) // 2]
     placed = np.asarray(o3d.io.read_point_cloud(str(d / f"{int(r['frame']):06d}_shape_velo.ply")
                                                 ).points)
-    np.testing.assert_allclose(placed, transform(shape_m, _truth_pose(sim_root, r, True)),
-                               atol=2e-3)
+    np.testing.assert_allclose(placed, transform(shape_m, _shape_pose(sim_root, r)), atol=2e-3)
     mo = o3d.io.read_triangle_mesh(str(exports["obj"] / fused_run.name / d.name / "mesh.obj"))
     assert len(mo.triangles) == len(tri)
     np.testing.assert_allclose(np.sort(np.asarray(mo.vertices), axis=0),
@@ -376,6 +386,7 @@ def test_npz_export_reads_back_with_numpy(fused_run, exports):
         np.testing.assert_array_equal(z["frames"], [int(r["frame"]) for r in ok])
         np.testing.assert_allclose(z["boxes"][:, 3], [float(r["x"]) for r in ok])
         np.testing.assert_allclose(z["refined_boxes"][:, 6], [float(r["ref_ry"]) for r in ok])
+        np.testing.assert_allclose(z["refined_boxes"][:, 2], [float(r["ref_l"]) for r in ok])
         np.testing.assert_allclose(z["quality"], [float(r["quality"]) for r in ok], rtol=1e-5)
         assert z["poses"].shape == (len(ok), 4, 4) and str(z["tracklet"]) == t["tracklet"]
 
@@ -410,7 +421,7 @@ def test_pcn_kitti_export_matches_pcn_and_pointr_readers(fused_run, exports, sim
                                atol=2e-3)
     corners = np.loadtxt(folder / "bboxes" / f"{cid}.txt")
     assert corners.shape == (8, 3)
-    pose = _truth_pose(sim_root, r, True)  # the refined box, from frames.csv and the calib
+    pose = _shape_pose(sim_root, r)  # the box the crop was normalised by (the alignment's)
     centre, heading = pose[:3, 3], pose[:3, 0] * [1, 1, 0]
     heading /= np.linalg.norm(heading)  # levelled in the velodyne frame, as PCN's boxes are
     np.testing.assert_allclose((corners.min(0) + corners.max(0)) / 2, centre, atol=2e-3)

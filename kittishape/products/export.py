@@ -6,12 +6,16 @@ so it appears complete or not at all; an existing ``OUT`` is replaced only with
 
 - ``ply``: per tracklet ``SSSS/TTTT/shape.ply`` and ``mesh.ply`` in the canonical object frame
   in metres (box centre, x heading, z up), and per kept output ``FFFFFF_shape_velo.ply`` /
-  ``FFFFFF_mesh_velo.ply``, the same placed in that frame's velodyne frame (the refined box);
+  ``FFFFFF_mesh_velo.ply``, the same placed in that frame's velodyne frame (the alignment's
+  box: where the shape was completed; frames.csv's grown box ``ref_*`` / ``ref_l`` moves the
+  box alone, :mod:`kittishape.tracking.extent`);
 - ``obj``: the meshes alone as Wavefront OBJ, ``mesh.obj`` and ``FFFFFF_mesh_velo.obj``;
 - ``npz``: ``SSSS_TTTT.npz`` per tracklet (:mod:`kittishape.formats.npz`);
 - ``pcn-kitti``: PCN's KITTI layout (:mod:`kittishape.formats.pcn_kitti`): each kept output's
-  crop (velodyne frame) and its box's 8 corners, the tracklets' id lists, PoinTr's
-  ``KITTI.json``, so that PCN, PoinTr (and GRNet) run on the same crops.
+  crop (velodyne frame) and its box's 8 corners (the box our network normalised the crop by:
+  the alignment's, the tracker's size), the tracklets' id lists, PoinTr's ``KITTI.json``, so
+  that PCN, PoinTr (and GRNet) run on the same crops in the same frame;
+- ``npz``'s ``refined_boxes`` are frames.csv's grown boxes (``ref_l`` their length).
 
 ``manifest.csv`` (and ``manifest.parquet`` with pyarrow) lists every exported output and
 tracklet (:mod:`kittishape.formats.manifest`). ``min_quality`` keeps the outputs whose
