@@ -92,13 +92,18 @@ def export(run_dirs, fmt, out, seq, min_quality, box, overwrite, quiet) -> None:
                    "meshes); repeatable.")
 @click.option("--write-calibration", is_flag=True,
               help="Write the models fitted on --fit as the shipped calibration.")
+@click.option("--select", "selection", type=click.Choice(["sequences", "fit-sets"]),
+              default="sequences", show_default=True,
+              help="How the quality features are chosen: leave one sequence out, or (fit-sets: "
+                   "each --fit one kind of car, two at least) the worst rho of a model fitted "
+                   "on one --fit and scored on another.")
 @click.option("--ablations", is_flag=True, help="Fused CD without each step of the fusion.")
 @click.option("--mesh/--no-mesh", "make_mesh", default=True, show_default=True)
 @click.option("--open3d-watertight", is_flag=True,
               help="Also open3d's is_watertight (self-intersections too; seconds per mesh).")
 @click.option("--quiet", "-q", is_flag=True)
-def fuse_eval(fit_runs, report_runs, held_runs, write_calibration, ablations, make_mesh,
-              open3d_watertight, quiet) -> None:
+def fuse_eval(fit_runs, report_runs, held_runs, write_calibration, selection, ablations,
+              make_mesh, open3d_watertight, quiet) -> None:
     """Print the products' figures against truth on simulated sequences: fused shape vs the
     best and the mean frame, mesh <-> truth distances and the watertight share, and the
     quality score's Spearman correlation with CD to truth (on --report with the fitted or
@@ -114,6 +119,8 @@ def fuse_eval(fit_runs, report_runs, held_runs, write_calibration, ablations, ma
         raise UserError("--held-out needs --fit runs")
     if not report_runs and not held_runs:
         raise UserError("nothing to report: pass --report or --held-out runs")
+    if selection == "fit-sets" and len(fit_runs) < 2:
+        raise UserError("--select fit-sets needs two --fit runs at least (one per kind of car)")
 
     def gather(runs, mesh: bool, o3d: bool, abl: bool):
         return ev.collect(list(runs), mesh_cfg=MeshConfig() if mesh else None,
@@ -121,18 +128,22 @@ def fuse_eval(fit_runs, report_runs, held_runs, write_calibration, ablations, ma
                           progress=None if quiet else lambda m: progress.note(m))
 
     if fit_runs:
-        fitted = gather(fit_runs, False, False, False)
-        fm, tm, info = ev.calibrate(fitted)
+        parts = [gather([f], False, False, False) for f in fit_runs]
+        fitted = [r for rs in parts for r in rs]
+        sets = ([k for k, rs in enumerate(parts) for _ in rs] if selection == "fit-sets"
+                else None)
+        fm, tm, info = ev.calibrate(fitted, sets)
         click.echo(f"quality fitted on {info['frames']} outputs of {info['tracklets']} "
-                   f"tracklets ({len(info['groups'])} sequences): output features "
-                   f"{', '.join(info['frame_features'])} (cross-validated rho "
-                   f"{info['frame_cv_rho']:.3f}); tracklet features "
-                   f"{', '.join(info['tracklet_features'])} (rho {info['tracklet_cv_rho']:.3f})")
+                   f"tracklets ({len(info['groups'])} sequences; features chosen "
+                   f"{info['selection']}): output features "
+                   f"{', '.join(info['frame_features'])} (rho {info['frame_cv_rho']:.3f}); "
+                   f"tracklet features {', '.join(info['tracklet_features'])} (rho "
+                   f"{info['tracklet_cv_rho']:.3f})")
         if write_calibration:
             click.echo(f"calibration -> {ev.write_calibration(fm, tm, info)}")
         if held_runs:
             _print_held_out(ev, fitted, [gather([h], False, False, False) for h in held_runs],
-                            held_runs)
+                            held_runs, sets)
     else:
         fm, tm = load_calibration()
     if not report_runs:
@@ -164,10 +175,10 @@ def _quality_line(q: dict) -> str:
             f"{q['rho_tracklets']:.3f}")
 
 
-def _print_held_out(ev, fitted: list, held: list[list], names) -> None:
+def _print_held_out(ev, fitted: list, held: list[list], names, sets=None) -> None:
     """The out-of-sample quality figures of each --held-out run and of all of them pooled."""
     pooled = [r for rs in held for r in rs]
-    preds = ev.held_out(fitted, pooled)
+    preds = ev.held_out(fitted, pooled, sets)
     click.echo("\nQuality out of sample (each sequence by the calibration fitted on the "
                "other --fit sequences):")
     k = 0

@@ -224,11 +224,31 @@ def test_held_out_quality_never_sees_the_sequence_it_predicts():
             assert not np.allclose(a, b)
 
 
+def test_features_chosen_across_fit_sets_are_the_ones_that_carry():
+    """Two kinds of car: a feature that predicts CD on both, and one that predicts it on the
+    first kind only (backwards on the second). Leave-one-sequence-out, fitted on both, can lean
+    on the second; across the fit sets only the one that carries is kept."""
+    from kittishape.research.fuse_eval import _select_across
+
+    rng = np.random.default_rng(0)
+    n = 400
+    sets = np.repeat([0, 1], n)
+    log_cd = rng.normal(0, 1, 2 * n)
+    carries = log_cd + rng.normal(0, 1.0, 2 * n)
+    kind_only = np.where(sets == 0, log_cd, -log_cd) + rng.normal(0, 0.3, 2 * n)
+    x = np.c_[kind_only, carries]
+    names = ("kind_only", "carries")
+    chosen, rho, _ = _select_across(x, np.exp(log_cd), sets, names, max_k=2)
+    assert chosen == ("carries",) and rho > 0.5
+
+
 def test_fuse_eval_refuses_held_out_without_a_fit_and_an_empty_report(tmp_path):
     res = run("fuse-eval", "--held-out", tmp_path)
     assert res.exit_code == 2 and "--held-out needs --fit" in res.output
     res = run("fuse-eval")
     assert res.exit_code == 2 and "nothing to report" in res.output
+    res = run("fuse-eval", "--fit", tmp_path, "--select", "fit-sets", "--held-out", tmp_path)
+    assert res.exit_code == 2 and "needs two --fit runs" in res.output
 
 
 # ------------------------------------------------------------------------------ the command

@@ -16,11 +16,14 @@ all in the tracklet's canonical frame (unit: its median box diagonal):
 - **quality**: Spearman's ρ of the predicted CD with the true CD over every output, the share
   of the worst decile (by true CD) that the lowest-quality decile holds, and ρ per tracklet.
 
-:func:`calibrate` fits the two quality models on one set of runs (leave-one-sequence-out
-cross-validation picks the features: the fewest within 0.005 of the best ρ) and the report is
-made on another. :func:`held_out` gives the same figures out of sample on the fit set itself
-(each sequence predicted by a calibration fitted without it), which is how a fit set is judged
-without the validation meshes.
+:func:`calibrate` fits the two quality models on one set of runs and the report is made on
+another. Leave-one-sequence-out cross-validation picks the features (the fewest within 0.005 of
+the best ρ), or, given fit sets of different kinds of car (``fuse-eval --select fit-sets``),
+the worst ρ of a model fitted on one kind and scored on another does: a calibration fitted on
+one kind collapsed on the other (history.md), and the cars it is used on are of neither.
+:func:`held_out` gives the same figures out of sample on the fit set itself (each sequence
+predicted by a calibration fitted without it), which is how a fit set is judged without the
+validation meshes.
 """
 
 from __future__ import annotations
@@ -232,21 +235,65 @@ def _select(x: np.ndarray, y: np.ndarray, g: np.ndarray, names: tuple[str, ...],
 FRAME_CANDIDATES = BASE_FEATURES + ("trk_log_cross", "trk_log_residual", "trk_log_agreement")
 
 
-def calibrate(results: list[TrackletResult]) -> tuple[LinearModel, LinearModel, dict]:
-    """Fit the per-output and the per-tracklet model on ``results`` (see the module docs)."""
+def _across_rho(x: np.ndarray, y: np.ndarray, sets: np.ndarray, names: tuple[str, ...]
+                ) -> float:
+    """The worst Spearman ρ of a model fitted on one fit set and scored on another, over
+    every ordered pair of sets."""
+    worst = math.inf
+    for a in np.unique(sets):
+        m = fit(x[sets == a], y[sets == a], names)
+        for b in np.unique(sets):
+            if b != a:
+                worst = min(worst, _spearman(m.predict_log_cd(x[sets == b]), y[sets == b]))
+    return worst
+
+
+def _select_across(x: np.ndarray, y: np.ndarray, sets: np.ndarray, names: tuple[str, ...],
+                   max_k: int = 3) -> tuple[tuple[str, ...], float, list]:
+    """As :func:`_select`, the score being :func:`_across_rho`: the features that carry from
+    one kind of car to another (each fit set one kind), not the best on one kind."""
+    scores = []
+    for k in range(1, max_k + 1):
+        for c in itertools.combinations(range(len(names)), k):
+            scores.append((_across_rho(x[:, list(c)], y, sets, tuple(names[i] for i in c)),
+                           tuple(names[i] for i in c)))
+    ok = [(s, c) for s, c in scores if math.isfinite(s)]
+    best = max(s for s, _ in ok)
+    _, neg, chosen = min((len(c), -s, c) for s, c in ok if s >= best - 0.005)
+    return chosen, -neg, sorted(ok, reverse=True)[:5]
+
+
+def calibrate(results: list[TrackletResult], sets: list[int] | None = None
+              ) -> tuple[LinearModel, LinearModel, dict]:
+    """Fit the per-output and the per-tracklet model on ``results`` (see the module docs).
+
+    ``sets``: each result's fit set (one per kind of car, e.g. the procedural and the block
+    cars); given (two sets or more), the features are chosen by :func:`_select_across` among
+    every feature, else by leave-one-sequence-out ρ among :data:`FRAME_CANDIDATES`.
+    """
     x = np.concatenate([r.x for r in results])
     y = np.concatenate([r.frame_cd for r in results])
     g = _groups(results)
-    cand = select(x, FRAME_FEATURES, FRAME_CANDIDATES)
-    feats, rho, top = _select(cand, y, g, FRAME_CANDIDATES)
+    across = sets is not None and len(set(sets)) > 1
+    if across:
+        fs = np.concatenate([[s] * r.outputs for s, r in zip(sets, results)])
+        feats, rho, top = _select_across(x, y, fs, FRAME_FEATURES)
+    else:
+        cand = select(x, FRAME_FEATURES, FRAME_CANDIDATES)
+        feats, rho, top = _select(cand, y, g, FRAME_CANDIDATES)
     frame_model = fit(select(x, FRAME_FEATURES, feats), y, feats)
     tx = np.stack([tracklet_features(r.x, frame_model.predict_log_cd(
         select(r.x, FRAME_FEATURES, feats))) for r in results])
     ty = np.array([r.fused_cd for r in results])
     tg = np.array([r.group for r in results])
-    tfeats, trho, ttop = _select(tx, ty, tg, TRACKLET_FEATURES, max_k=2)
+    if across:
+        tfeats, trho, ttop = _select_across(tx, ty, np.asarray(sets), TRACKLET_FEATURES,
+                                            max_k=2)
+    else:
+        tfeats, trho, ttop = _select(tx, ty, tg, TRACKLET_FEATURES, max_k=2)
     tracklet_model = fit(select(tx, TRACKLET_FEATURES, tfeats), ty, tfeats)
-    info = {"frame_features": list(feats), "frame_cv_rho": rho,
+    info = {"selection": "across fit sets" if across else "leave one sequence out",
+            "frame_features": list(feats), "frame_cv_rho": rho,
             "tracklet_features": list(tfeats), "tracklet_cv_rho": trho,
             "frames": len(y), "tracklets": len(results),
             "groups": sorted(set(g.tolist())),
@@ -277,18 +324,20 @@ def predictions(results: list[TrackletResult], frame_model: LinearModel,
     return out
 
 
-def held_out(fit_results: list[TrackletResult], results: list[TrackletResult]
-             ) -> list[tuple[np.ndarray, float]]:
+def held_out(fit_results: list[TrackletResult], results: list[TrackletResult],
+             sets: list[int] | None = None) -> list[tuple[np.ndarray, float]]:
     """:func:`predictions` of ``results``, each sequence's by the calibration
-    (:func:`calibrate`, its feature choice included) fitted on the ``fit_results`` of the
-    other sequences: out of sample for a sequence of the fit set, the full fit for any other."""
+    (:func:`calibrate`, its feature choice included, ``sets`` those of ``fit_results``)
+    fitted on the ``fit_results`` of the other sequences: out of sample for a sequence of the
+    fit set, the full fit for any other."""
     out: list = [None] * len(results)
     for grp in sorted({r.group for r in results}):
-        rest = [r for r in fit_results if r.group != grp]
+        keep = [i for i, r in enumerate(fit_results) if r.group != grp]
+        rest = [fit_results[i] for i in keep]
         if len({r.group for r in rest}) < 2:
             raise UserError("held-out figures need at least two fit sequences besides the one "
                             "held out")
-        fm, tm, _ = calibrate(rest)
+        fm, tm, _ = calibrate(rest, None if sets is None else [sets[i] for i in keep])
         idx = [i for i, r in enumerate(results) if r.group == grp]
         for i, p in zip(idx, predictions([results[i] for i in idx], fm, tm)):
             out[i] = p
