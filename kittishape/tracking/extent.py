@@ -104,9 +104,9 @@ def measure_spans(scan_xyz: np.ndarray, rows: list[TrackRow], calib: Calib,
         return []
     o2vs = [object_to_velo(r, calib) for r in rows]
     reach2 = [(box_diagonal(r) / 2 + cfg.reach) ** 2 for r in rows]
-    near = within_xy(scan_xyz, [m[:2, 3] for m in o2vs], reach2)
+    cand = within_xy(scan_xyz, [m[:2, 3] for m in o2vs], reach2)
     out = []
-    for idx, r, o2v in zip(near, rows, o2vs):
+    for idx, r, o2v in zip(cand, rows, o2vs):
         inv = np.linalg.inv(o2v)
         obj = transform(scan_xyz[idx, :3].astype(np.float64), inv)
         sensor_x = inv[0, 3]  # the velodyne origin in the object frame
