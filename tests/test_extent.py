@@ -58,7 +58,8 @@ def test_a_short_box_grows_to_the_vans_end() -> None:
     span = span_of(band_along(pts, row, CFG), row, -1.0, CFG)
     shift, length = extend_box(span, row, 0.0, len(pts), None, CFG)
     # the van's far end is 1.2 m beyond the box's: the box reaches it, less the tolerance
-    assert abs(length - VAN[2]) < CFG.tolerance + 0.05
+    # (and the run's third outermost point)
+    assert abs(length - VAN[2]) < CFG.tolerance + 0.1
     assert abs(offset - shift) < 0.08  # the centre error 0.6 m → under 8 cm
     assert shift > 0  # … moved away from the sensor, towards the far end
 
@@ -187,7 +188,8 @@ def test_complete_writes_the_grown_box(tmp_path, tiny_calib) -> None:
     res = run(*common, "--out", tmp_path / "grown")
     assert res.exit_code == 0, res.output
     err, length = _centre_errors(tmp_path / "grown" / "0005" / "frames.csv", truth_x)
-    assert max(err) < 0.1 and all(abs(v - VAN[2]) < 0.15 for v in length)  # from 0.6 m, 4.3 m
+    # from 0.6 m and 4.3 m; the grown end stops the tolerance short of the car's last points
+    assert max(err) < 0.1 and all(abs(v - VAN[2]) < CFG.tolerance + 0.1 for v in length)
     kitti = (tmp_path / "grown" / "0005" / "refined_tracks.txt").read_text().split()
     assert abs(float(kitti[12]) - length[0]) < 1e-3  # the KITTI file has the grown length
     res = run(*common, "--out", tmp_path / "plain", "--no-box-extent")
@@ -195,3 +197,17 @@ def test_complete_writes_the_grown_box(tmp_path, tiny_calib) -> None:
     err, length = _centre_errors(tmp_path / "plain" / "0005" / "frames.csv", truth_x)
     assert min(err) > 0.55 and set(length) == {4.3}
 
+
+
+def test_stray_returns_do_not_carry_the_run() -> None:
+    """Two stray returns chained past a right-length box's end (each within the gap of the
+    next) do not move it; a third makes it a run of the car's."""
+    rng = np.random.default_rng(6)
+    row = TrackRow(0, 1, "Car", *VAN, 0.0, 0.0, 0.0, 0.0)
+    pts = van_surface(rng)
+    stray = np.array([[-VAN[2] / 2 - 0.3, 0.0, 0.2], [-VAN[2] / 2 - 0.6, 0.1, 0.3]])
+    span = span_of(band_along(np.concatenate([pts, stray]), row, CFG), row, -1.0, CFG)
+    assert extend_box(span, row, 0.0, len(pts), None, CFG) == (0.0, row.l)
+    third = np.array([[-VAN[2] / 2 - 0.9, -0.1, 0.1]])
+    span = span_of(band_along(np.concatenate([pts, stray, third]), row, CFG), row, -1.0, CFG)
+    assert extend_box(span, row, 0.0, len(pts), None, CFG)[1] > row.l + 0.15

@@ -44,6 +44,7 @@ class ExtentConfig:
     min_points: int = 30  # crop points below which the tracker's box is kept
     dense: int = 200  # crop points from which a frame's length counts for its tracklet's
     min_frames: int = 3  # dense frames before the tracklet's length is used
+    end_points: int = 3  # a run ends at its third outermost point: stray returns chain on
 
 
 @dataclass(frozen=True)
@@ -83,7 +84,9 @@ def band_along(obj: np.ndarray, row: TrackRow, cfg: ExtentConfig) -> np.ndarray:
 
 def span_of(xs: np.ndarray, row: TrackRow, near: float, cfg: ExtentConfig) -> Span:
     """The connected run of the sorted ``xs`` (:func:`band_along`) through the box: grown from
-    the box's own points outward while the next point is nearer than ``gap``."""
+    the box's own points outward while the next point is nearer than ``gap``, its ends at its
+    ``end_points``-th outermost points (one or two stray returns, spray or a mixed pixel at an
+    edge, chain the run on by up to a gap each and do not show the car)."""
     half = row.l / 2
     inside = np.flatnonzero(np.abs(xs) <= half)
     if len(inside) < 3:
@@ -92,8 +95,12 @@ def span_of(xs: np.ndarray, row: TrackRow, near: float, cfg: ExtentConfig) -> Sp
     i0, i1 = int(inside[0]), int(inside[-1])
     breaks_lo = np.flatnonzero(steps[:i0])
     breaks_hi = np.flatnonzero(steps[i1:])
-    lo = float(xs[breaks_lo[-1] + 1] if len(breaks_lo) else xs[0])
-    hi = float(xs[i1 + breaks_hi[0]] if len(breaks_hi) else xs[-1])
+    j0 = int(breaks_lo[-1] + 1 if len(breaks_lo) else 0)
+    j1 = int(i1 + breaks_hi[0] if len(breaks_hi) else len(xs) - 1)
+    k = cfg.end_points - 1
+    # never inside the box's own points
+    lo = float(xs[min(j0 + k, i0)])
+    hi = float(xs[max(j1 - k, i1)])
     return Span(lo, hi, near)
 
 
