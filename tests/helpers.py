@@ -3,6 +3,7 @@ synthetic KITTI sequences, the small network config, car-like clouds."""
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -116,3 +117,11 @@ def base(root: Path, out: Path, *extra) -> list:
     """``complete`` of the tiny sequence 0003 (ground-truth tracks, raw) into ``out``."""
     return ["complete", "--seq", 3, "--root", root, "--tracks", "gt", "--method", "raw", "--out",
             out, "-q", *extra]
+
+
+def car_points(seed: int = 3, n: int = 6000) -> np.ndarray:
+    """(n, 3) points on a procedural car's true surface, scaled by its box diagonal."""
+    from kittishape.sim.shapes import generate_car, ground_truth_points
+
+    car = generate_car(seed)
+    return ground_truth_points(car, n, seed=1) / math.sqrt(sum(d * d for d in car.dims))

@@ -1,0 +1,99 @@
+"""The quality score per output and its calibration (issue 20 item 3): ranking, the held-out
+figures, the feature choice across fit sets, fuse-eval's usage errors."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from kittishape.products.fuse import FrameInput, fuse
+from tests.helpers import car_points, run
+
+
+def test_quality_ranks_a_shifted_output_below_the_right_ones():
+    from kittishape.products.quality import (
+        FRAME_FEATURES,
+        frame_features,
+        load_calibration,
+        select,
+    )
+
+    truth = car_points(7)
+    rng = np.random.default_rng(3)
+    frames, rows = [], []
+    for k in range(10):
+        out = truth[rng.choice(len(truth), 2048, replace=False)] + rng.normal(0, 0.004,
+                                                                              (2048, 3))
+        if k == 4:
+            out = out + [0.08, 0.03, 0.0]  # a wrong output: shifted by 8% of the diagonal
+        obs = truth[truth[:, 1] > 0.12][rng.choice(200, 150, replace=False)]
+        frames.append(FrameInput(k, out, obs, 150))
+        rows.append({"frame": str(k), "n_points": "150", "align_rx": "0", "align_ry": "0",
+                     "x": "1.0", "z": "15.0"})
+    fused = fuse(frames)
+    x = frame_features(rows, [f.output for f in frames], {}, fused)
+    model, _ = load_calibration()
+    q, cd = model.score(select(x, FRAME_FEATURES, model.features))
+    assert q[4] < np.delete(q, 4).min()
+    assert cd[4] > np.delete(cd, 4).max()
+
+
+def _synthetic_results(seed: int = 0) -> list:
+    """Tracklets of four sequences whose log CD follows the crop points' log, with noise."""
+    from kittishape.products.quality import FRAME_FEATURES
+    from kittishape.research.fuse_eval import TrackletResult
+
+    rng = np.random.default_rng(seed)
+    col = FRAME_FEATURES.index("log_points")
+    out = []
+    for g in range(4):
+        for t in range(3):
+            x = rng.normal(0, 1, (12, len(FRAME_FEATURES)))
+            cd = np.exp(1.0 - 0.8 * x[:, col] + rng.normal(0, 0.3, 12))
+            out.append(TrackletResult(f"run/{g:04d}", f"{g}-{t}", False, cd, x,
+                                      float(cd.mean()), float(cd.mean()), float(cd.mean())))
+    return out
+
+
+def test_held_out_quality_never_sees_the_sequence_it_predicts():
+    from kittishape.research.fuse_eval import held_out, quality_figures
+
+    res = _synthetic_results()
+    preds = held_out(res, res)
+    assert quality_figures(res, preds=preds)["rho"] > 0.6  # the signal, each in its place
+    scrambled = _synthetic_results()
+    for r in scrambled:
+        if r.group == "run/0001":  # its truth changed: only the others' fits see it
+            r.frame_cd = r.frame_cd[::-1].copy()
+    again = held_out(scrambled, scrambled)
+    for r, (a, _), (b, _) in zip(res, preds, again):
+        if r.group == "run/0001":
+            np.testing.assert_array_equal(a, b)
+        else:
+            assert not np.allclose(a, b)
+
+
+def test_features_chosen_across_fit_sets_are_the_ones_that_carry():
+    """Two kinds of car: a feature that predicts CD on both, and one that predicts it on the
+    first kind only (backwards on the second). Leave-one-sequence-out, fitted on both, can lean
+    on the second; across the fit sets only the one that carries is kept."""
+    from kittishape.research.fuse_eval import _select_across
+
+    rng = np.random.default_rng(0)
+    n = 400
+    sets = np.repeat([0, 1], n)
+    log_cd = rng.normal(0, 1, 2 * n)
+    carries = log_cd + rng.normal(0, 1.0, 2 * n)
+    kind_only = np.where(sets == 0, log_cd, -log_cd) + rng.normal(0, 0.3, 2 * n)
+    x = np.c_[kind_only, carries]
+    names = ("kind_only", "carries")
+    chosen, rho, _ = _select_across(x, np.exp(log_cd), sets, names, max_k=2)
+    assert chosen == ("carries",) and rho > 0.5
+
+
+def test_fuse_eval_refuses_held_out_without_a_fit_and_an_empty_report(tmp_path):
+    res = run("fuse-eval", "--held-out", tmp_path)
+    assert res.exit_code == 2 and "--held-out needs --fit" in res.output
+    res = run("fuse-eval")
+    assert res.exit_code == 2 and "nothing to report" in res.output
+    res = run("fuse-eval", "--fit", tmp_path, "--select", "fit-sets", "--held-out", tmp_path)
+    assert res.exit_code == 2 and "needs two --fit runs" in res.output
