@@ -69,8 +69,7 @@ def gallery_figure(cars: list, cols: int = 6, source: str = "kittishape.sim.shap
     titled with its style and ``l × w × h`` in metres; ``source`` names their generator."""
     rows = (len(cars) + cols - 1) // cols
     fig = new_figure(2.4 * cols, 1.6 * rows + 0.4)
-    fig.suptitle(f"{len(cars)} procedural cars ({source}): body, wheels, mirrors, "
-                 "bumpers")
+    fig.suptitle(f"{len(cars)} generated cars ({source}): body, wheels, mirrors, bumpers")
     for k, car in enumerate(cars):
         ax = fig.add_subplot(rows, cols, k + 1, projection="3d")
         draw_mesh(ax, car.vertices, car.triangles, PART_COLORS[car.part])

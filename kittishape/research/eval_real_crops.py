@@ -45,7 +45,7 @@ from kittishape.research.eval_boxes import (
 )
 from kittishape.sim.pose_error import draw_disturbance
 from kittishape.sim.tracker import TrackerNoise, simulate_tracks
-from kittishape.tracking.extent import ExtentConfig, TrackletLengths, grown_box, measure_spans
+from kittishape.tracking.extent import ExtentConfig, TrackletLengths, grown_box, measure_frames
 from kittishape.tracking.frames import CropConfig, NormalisedFrame
 
 MODELS = ("kitti", "paper")
@@ -232,18 +232,14 @@ def _frames(sq, frame: int, items: list[tuple[Case, TrackRow]], crop: CropConfig
     enough points; with ``extent``, the ``kitti`` cases' spans measured and their tracklets'
     lengths (``lengths``, by case) kept up to date, as the pipeline does."""
     scan = sq.scan(frame)
-    rows = [r for _, r in items]
-    crops = crop_boxes(scan, rows, sq.calib, crop)
-    spans = (measure_spans(scan, rows, sq.calib, extent) if extent is not None
-             else [None] * len(rows))
+    crops = crop_boxes(scan, [r for _, r in items], sq.calib, crop)
+    nfs = [normalise_crop(cr, r, crop, c.key, np.random.default_rng(
+        _seed(seed, seq, c.key, frame))) for (c, r), cr in zip(items, crops)]
+    if extent is not None and lengths is not None:
+        measure_frames(scan, [nf for (c, _), nf in zip(items, nfs) if c.model == "kitti"],
+                       sq.calib, extent, lengths, causal)
     out = []
-    for (c, r), cr, span in zip(items, crops, spans):
-        nf = normalise_crop(cr, r, crop, c.key, np.random.default_rng(
-            _seed(seed, seq, c.key, frame)))
-        if span is not None and c.model == "kitti" and lengths is not None:
-            tl = lengths.setdefault(c.key, TrackletLengths(extent))
-            tl.add(frame, span, nf.n_observed)
-            nf.span, nf.length = span, tl.length(frame, causal)
+    for (c, _), nf in zip(items, nfs):
         if not len(nf.points):
             continue
         if c.model == "paper":

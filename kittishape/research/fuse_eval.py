@@ -32,6 +32,7 @@ import itertools
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -217,19 +218,26 @@ def _cv_rho(x: np.ndarray, y: np.ndarray, g: np.ndarray, names: tuple[str, ...])
     return _spearman(pred, y)
 
 
-def _select(x: np.ndarray, y: np.ndarray, g: np.ndarray, names: tuple[str, ...],
-            max_k: int = 3) -> tuple[tuple[str, ...], float, list]:
-    """The features (subsets of ``names`` up to ``max_k``) by leave-one-group-out ρ: the
-    fewest within 0.005 of the best, then the best of those."""
+def _choose(names: tuple[str, ...], score: Callable[[list[int], tuple[str, ...]], float],
+            max_k: int) -> tuple[tuple[str, ...], float, list]:
+    """The subset of ``names`` (up to ``max_k``) by ``score(columns, names)``: the fewest
+    within 0.005 of the best, then the best of those; with the top five."""
     scores = []
     for k in range(1, max_k + 1):
         for c in itertools.combinations(range(len(names)), k):
-            scores.append((_cv_rho(x[:, list(c)], y, g, tuple(names[i] for i in c)),
-                           tuple(names[i] for i in c)))
-    best = max(s for s, _ in scores if math.isfinite(s))
-    near = [(len(c), -s, c) for s, c in scores if math.isfinite(s) and s >= best - 0.005]
-    _, neg, chosen = min(near)
-    return chosen, -neg, sorted(scores, reverse=True)[:5]
+            sub = tuple(names[i] for i in c)
+            scores.append((score(list(c), sub), sub))
+    ok = [(s, c) for s, c in scores if math.isfinite(s)]
+    best = max(s for s, _ in ok)
+    _, neg, chosen = min((len(c), -s, c) for s, c in ok if s >= best - 0.005)
+    return chosen, -neg, sorted(ok, reverse=True)[:5]
+
+
+def _select(x: np.ndarray, y: np.ndarray, g: np.ndarray, names: tuple[str, ...],
+            max_k: int = 3) -> tuple[tuple[str, ...], float, list]:
+    """The features (subsets of ``names`` up to ``max_k``) by leave-one-group-out ρ
+    (:func:`_choose`)."""
+    return _choose(names, lambda c, sub: _cv_rho(x[:, c], y, g, sub), max_k)
 
 
 FRAME_CANDIDATES = BASE_FEATURES + ("trk_log_cross", "trk_log_residual", "trk_log_agreement")
@@ -252,15 +260,7 @@ def _select_across(x: np.ndarray, y: np.ndarray, sets: np.ndarray, names: tuple[
                    max_k: int = 3) -> tuple[tuple[str, ...], float, list]:
     """As :func:`_select`, the score being :func:`_across_rho`: the features that carry from
     one kind of car to another (each fit set one kind), not the best on one kind."""
-    scores = []
-    for k in range(1, max_k + 1):
-        for c in itertools.combinations(range(len(names)), k):
-            scores.append((_across_rho(x[:, list(c)], y, sets, tuple(names[i] for i in c)),
-                           tuple(names[i] for i in c)))
-    ok = [(s, c) for s, c in scores if math.isfinite(s)]
-    best = max(s for s, _ in ok)
-    _, neg, chosen = min((len(c), -s, c) for s, c in ok if s >= best - 0.005)
-    return chosen, -neg, sorted(ok, reverse=True)[:5]
+    return _choose(names, lambda c, sub: _across_rho(x[:, c], y, sets, sub), max_k)
 
 
 def calibrate(results: list[TrackletResult], sets: list[int] | None = None

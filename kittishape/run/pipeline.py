@@ -40,7 +40,7 @@ from kittishape.run.records import record, write_output
 from kittishape.run.results import ResultsFolder, RunSummary
 from kittishape.run.scoring import TrackletScores
 from kittishape.run.tables import write_tables
-from kittishape.tracking.extent import TrackletLengths, measure_spans
+from kittishape.tracking.extent import TrackletLengths, measure_frames
 from kittishape.tracking.frames import NormalisedFrame, crop_boxes, degenerate, normalise_crop
 from kittishape.tracking.tracklets import Tracklet, build_tracklets, repeated_rows
 
@@ -391,18 +391,14 @@ class CompletionPipeline:
                 boxes.append((tl, row, mine))
             elif write and mine:
                 records[tl.key].append(record(tl, row, "bad_box", 0, why))
-        rows = [row for _, row, _ in boxes]
-        crops = crop_boxes(scan, rows, self.seq.calib, cfg.crop)
-        spans = (measure_spans(scan, rows, self.seq.calib, cfg.extent) if cfg.extent
-                 else [None] * len(rows))
-        for (tl, row, mine), crop, span in zip(boxes, crops, spans):
-            rng = np.random.default_rng(_seed_of(cfg.seed, self.seq.seq, tl.key, frame))
-            nf = normalise_crop(crop, row, cfg.crop, tl.key, rng)
-            if span is not None:  # this thread alone touches the lengths, in frame order
-                lengths = self.lengths.setdefault(tl.key, TrackletLengths(cfg.extent))
-                lengths.add(frame, span, nf.n_observed)
-                nf.span = span
-                nf.length = lengths.length(frame, causal=self.method.passes == 1)
+        crops = crop_boxes(scan, [row for _, row, _ in boxes], self.seq.calib, cfg.crop)
+        nfs = [normalise_crop(crop, row, cfg.crop, tl.key, np.random.default_rng(
+            _seed_of(cfg.seed, self.seq.seq, tl.key, frame)))
+            for (tl, row, _), crop in zip(boxes, crops)]
+        if cfg.extent is not None:  # this thread alone touches the lengths, in frame order
+            measure_frames(scan, nfs, self.seq.calib, cfg.extent, self.lengths,
+                           causal=self.method.passes == 1)
+        for (tl, row, mine), nf in zip(boxes, nfs):
             if len(nf.points):
                 ready.append((tl, nf, mine))
             elif write and mine:

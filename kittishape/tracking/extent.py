@@ -23,12 +23,16 @@ Units are metres in the tracker box's metric object frame (x along the heading, 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from kittishape.formats.kitti import Calib, TrackRow
 from kittishape.geometry.boxes import box_diagonal, object_to_velo, transform
 from kittishape.neighbours.xy import within_xy
+
+if TYPE_CHECKING:  # frames.py imports Span from here
+    from kittishape.tracking.frames import NormalisedFrame
 
 
 @dataclass(frozen=True)
@@ -120,6 +124,18 @@ def measure_spans(scan_xyz: np.ndarray, rows: list[TrackRow], calib: Calib,
         near = float(np.sign(sensor_x)) if abs(sensor_x) > r.l / 2 else 0.0
         out.append(span_of(band_along(obj, r, cfg), r, near, cfg))
     return out
+
+
+def measure_frames(scan_xyz: np.ndarray, frames: list[NormalisedFrame], calib: Calib,
+                   cfg: ExtentConfig, lengths: dict[str, TrackletLengths], causal: bool) -> None:
+    """Measure the spans of one scan's normalised frames (their tracker boxes), add them to
+    their tracklets' :class:`TrackletLengths` (``lengths``, by tracklet key, created as needed;
+    frames in frame order) and set each frame's ``span`` and ``length`` (the tracklet's length
+    at it: ``causal`` online, all frames offline)."""
+    for nf, span in zip(frames, measure_spans(scan_xyz, [nf.row for nf in frames], calib, cfg)):
+        tl = lengths.setdefault(nf.tracklet, TrackletLengths(cfg))
+        tl.add(nf.frame, span, nf.n_observed)
+        nf.span, nf.length = span, tl.length(nf.frame, causal)
 
 
 @dataclass
