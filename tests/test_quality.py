@@ -97,3 +97,29 @@ def test_fuse_eval_refuses_held_out_without_a_fit_and_an_empty_report(tmp_path):
     assert res.exit_code == 2 and "nothing to report" in res.output
     res = run("fuse-eval", "--fit", tmp_path, "--select", "fit-sets", "--held-out", tmp_path)
     assert res.exit_code == 2 and "needs two --fit runs" in res.output
+
+
+def test_unseen_share_is_the_part_of_the_car_no_crop_saw():
+    """Crops of one flank leave the other half of the output unseen; crops all round leave
+    none of it."""
+    from kittishape.products.quality import FRAME_FEATURES, SEEN_RADIUS, frame_features
+
+    truth = car_points(5)
+    rng = np.random.default_rng(1)
+    col = FRAME_FEATURES.index("log_unseen")
+    unseen = {}
+    for name, keep in (("one flank", truth[:, 1] > 0.0), ("all round", np.ones(len(truth), bool))):
+        frames, rows = [], []
+        for k in range(6):
+            out = truth[rng.choice(len(truth), 2048, replace=False)]
+            side = truth[keep]
+            obs = side[rng.choice(len(side), 600, replace=False)]
+            frames.append(FrameInput(k, out, obs, 600))
+            rows.append({"frame": str(k), "n_points": "600", "align_rx": "0", "align_ry": "0",
+                         "x": "1.0", "z": "10.0"})
+        x = frame_features(rows, [f.output for f in frames], {}, fuse(frames))
+        unseen[name] = np.exp(x[:, col])
+    out = frames[0].output
+    far_side = (out[:, 1] < -SEEN_RADIUS).mean()  # beyond the radius of every flank point
+    assert np.all(unseen["one flank"] > 0.8 * far_side)
+    assert np.all(unseen["all round"] < 0.05)

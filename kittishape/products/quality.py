@@ -16,6 +16,11 @@ Per output (completed frame) the features are read from the run and from the tra
 ``levelled``       1 if the pose refinement was accepted (an accepted refinement of an
                    upright car levels it: roll and pitch exactly 0), else 0
 ``log_range``      log of the distance to the sensor (m)
+``log_cross``      log of the mean squared distance of the tracklet's registered crops
+                   to the output (what was seen and the output misses)
+``log_unseen``     log of the share of the output farther than :data:`SEEN_RADIUS`
+                   from every registered crop point of the tracklet (the part of the
+                   car no frame saw: there the output is the network's guess)
 =================  ===============================================================
 
 A linear model of log(CD ×10⁴ to truth) on the standardised features, fitted by least squares
@@ -39,14 +44,18 @@ from kittishape.errors import UserError
 from kittishape.neighbours.search import nn_sq_np
 
 BASE_FEATURES = ("log_points", "log_fidelity", "log_future", "log_consistency",
-                 "log_agreement", "log_residual", "levelled", "log_range", "log_cross")
+                 "log_agreement", "log_residual", "levelled", "log_range", "log_cross",
+                 "log_unseen")
 # each base feature, and its mean over the frame's tracklet (what the car as a whole shows)
 FRAME_FEATURES = BASE_FEATURES + tuple(f"trk_{f}" for f in BASE_FEATURES)
 TRACKLET_FEATURES = ("log_outputs", "log_points_max", "mean_log_cross", "mean_log_agreement",
                      "mean_log_residual", "mean_frame_log_cd")
+# normalised units (10 cm on a 5 m diagonal): about the spacing of the CROSS_POINTS kept; chosen
+# among 0.02, 0.03, 0.05 by the leave-one-sequence-out rho on the procedural fit set
+SEEN_RADIUS = 0.02
 CROSS_POINTS = 4096  # registered crop points the cross fidelity uses (a seeded subset)
 CALIBRATION = Path(__file__).with_name("calibration.json")
-_EPS = 1e-3  # ×10⁴ units: keeps the logs of near-zero figures finite
+_EPS = 1e-3  # ×10⁴ units (a share for log_unseen): keeps the logs of near-zero figures finite
 
 
 @dataclass
@@ -155,7 +164,9 @@ def frame_features(rows: list[dict[str, str]], outputs: list[np.ndarray],
                    1.0 if rx == 0.0 and ry == 0.0 else 0.0,
                    math.log(max(math.hypot(num(r["x"]), num(r["z"])), 0.5)),
                    _log(1e4 * float(nn_sq_np(obs, outputs[i]).mean())) if len(obs)
-                   else math.nan]
+                   else math.nan,
+                   _log(float((nn_sq_np(outputs[i], obs) > SEEN_RADIUS**2).mean()))
+                   if len(obs) else math.nan]
     seen = np.isfinite(base)
     trk = np.where(seen.any(0), np.where(seen, base, 0.0).sum(0) / np.maximum(seen.sum(0), 1),
                    np.nan)
