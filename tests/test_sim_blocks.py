@@ -1,5 +1,5 @@
-"""The blocks generator (kittishape.sim.blocks): closed cars in their box, seeded, unlike the
-training cars, and simulated sequences whose truth rebuilds them."""
+"""The blocks generators (kittishape.sim.blocks): closed cars in their box, seeded, unlike the
+training cars, sharp or rounded, and simulated sequences whose truth rebuilds them."""
 
 from __future__ import annotations
 
@@ -12,15 +12,17 @@ from click.testing import CliRunner
 from kittishape.cli.main import cli
 
 from kittishape.neighbours.search import chamfer_np, nn_sq_np
-from kittishape.sim.blocks import CABIN, CABINS, generate_block_car
+from kittishape.sim.blocks import CABIN, CABINS, generate_block_car, generate_rounded_car
 from kittishape.sim.shapes import generate_car, ground_truth_points
 
 
+@pytest.mark.parametrize("kind", ["blocks", "rounded"])
 @pytest.mark.parametrize("cabin", CABINS)
-def test_block_cars_are_closed_parts_filling_their_box(cabin):
+def test_block_cars_are_closed_parts_filling_their_box(cabin, kind):
+    make = generate_rounded_car if kind == "rounded" else generate_block_car
     for seed in range(3):
-        car = generate_block_car(seed, cabin=cabin)
-        assert car.style == f"blocks-{cabin}"
+        car = make(seed, cabin=cabin)
+        assert car.style == f"{kind}-{cabin}"
         d = np.array(car.dims)
         np.testing.assert_allclose(car.vertices.min(0), -d / 2, atol=1e-9)
         np.testing.assert_allclose(car.vertices.max(0), d / 2, atol=1e-9)
@@ -47,6 +49,20 @@ def test_block_cars_are_seeded():
     assert {generate_block_car(s).style for s in range(30)} == {f"blocks-{c}" for c in CABINS}
 
 
+def test_rounded_cars_are_the_block_cars_with_their_edges_rounded():
+    """The same seed's car, sharp and rounded: the same box and kind of cabin, each block in
+    the same bounds, its corners cut off."""
+    for seed in range(4):
+        sharp, round_ = generate_block_car(seed), generate_rounded_car(seed)
+        assert sharp.dims == round_.dims and sharp.style[6:] == round_.style[7:]
+        for k in (0, CABIN):
+            v, _ = sharp.parts(k)
+            r, _ = round_.parts(k)
+            np.testing.assert_allclose(r.min(0), v.min(0), atol=1e-9)
+            np.testing.assert_allclose(r.max(0), v.max(0), atol=1e-9)
+            assert np.median(np.sqrt(nn_sq_np(v, r))) > 0.02 * sharp.dims[2]
+
+
 def test_block_cars_lie_outside_the_training_cars():
     """A block car is further from its nearest training car than a new training car is
     (normalised CD to the nearest of eight), by a clear margin."""
@@ -63,16 +79,17 @@ def test_block_cars_lie_outside_the_training_cars():
     assert np.median(blocks) > 1.4 * np.median(new_training)
 
 
-def test_simulate_blocks_stores_cars_that_the_truth_rebuilds(tmp_path):
+@pytest.mark.parametrize("kind", ["blocks", "rounded"])
+def test_simulate_blocks_stores_cars_that_the_truth_rebuilds(tmp_path, kind):
     from kittishape.research.fuse_truth import DenseTruth
 
     res = CliRunner().invoke(cli, ["simulate", "--seq", "2", "--out", str(tmp_path), "--frames",
-                                   "2", "--cars", "2", "--generator", "blocks", "-q"])
+                                   "2", "--cars", "2", "--generator", kind, "-q"])
     assert res.exit_code == 0, res.output
     shapes = tmp_path / "training" / "shapes" / "0002"
     scene = json.loads((shapes / "scene.json").read_text())
     car = scene["cars"][0]
-    assert car["generator"] == "blocks" and car["style"].startswith("blocks-")
+    assert car["generator"] == kind and car["style"].startswith(f"{kind}-")
     stored = np.load(shapes / f"{car['track_id']:04d}.npy")
     truth = DenseTruth(shapes, n=4096)
     assert truth.car(car["track_id"]).style == car["style"]

@@ -463,7 +463,8 @@ def _version(sensor: str) -> str:
 def write_gallery(out: Path, count: int = 36, seed: int = 0, generator: str = "procedural"
                   ) -> str:
     """``kittishape gallery``: a PNG of ``count`` cars of ``generator`` (``procedural``, the
-    training cars, or ``blocks``: :mod:`kittishape.sim.blocks`); returns what it drew."""
+    training cars, or ``blocks`` / ``rounded``: :mod:`kittishape.sim.blocks`); returns what it
+    drew."""
     from collections import Counter
 
     from kittishape.figures.render import gallery_figure, save_png

@@ -10,10 +10,17 @@ gives the kind of car: three-box (boot and bonnet), two-box (hatch), one-box (va
 (:func:`~kittishape.sim.shapes.sample_dims`), so that the cars differ from the training cars
 in shape, not in size. Used to fit the quality calibration on cars unlike the training cars
 (``kittishape simulate --generator blocks``); never for training.
+
+A third kind, ``rounded`` (``--generator rounded``), is the same cars with every block's edges
+and corners rounded (the hull of spheres at its corners, pulled in so that the car keeps its
+box): between the sharp blocks and the smooth lofts, a third kind of car for the fits across
+kinds (``fuse-eval --select fit-sets``). Its radii come from a stream of their own, so a seed
+gives the same car in both kinds, sharp or rounded.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -29,7 +36,8 @@ from kittishape.sim.shapes import (
 )
 
 GENERATOR = "blocks"
-GENERATORS = ("procedural", GENERATOR)  # the training cars' generator, and this one
+ROUNDED = "rounded"
+GENERATORS = ("procedural", GENERATOR, ROUNDED)  # the training cars' generator, and these two
 CABINS = ("three-box", "two-box", "one-box", "pickup")
 CABIN = 4  # CarMesh part kind of the cabin block (its own kind: the truth drops what it hides)
 
@@ -40,6 +48,8 @@ def car_generator(name: str) -> tuple[Callable[[int], CarMesh], str]:
         return generate_car, "kittishape.sim.shapes"
     if name == GENERATOR:
         return generate_block_car, "kittishape.sim.blocks"
+    if name == ROUNDED:
+        return generate_rounded_car, "kittishape.sim.blocks"
     raise UserError(f"unknown car generator {name!r} (one of {', '.join(GENERATORS)})")
 
 
@@ -59,6 +69,21 @@ def convex_block(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return v, t.astype(np.int32)
 
 
+def rounded_block(points: np.ndarray, radius: float, n: int = 26) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`convex_block` of (N, 3) ``points`` with edges and corners rounded by ``radius``
+    (metres): the hull of spheres (``n`` points each) at the points pulled in per axis by the
+    radius, so that its bounding box is the points' own."""
+    lo, hi = points.min(0), points.max(0)
+    mid, half = (lo + hi) / 2, (hi - lo) / 2
+    r = min(radius, 0.45 * float(half.min()))
+    inner = mid + (points - mid) * (half - r) / np.maximum(half, 1e-9)
+    k = np.arange(n) + 0.5  # a Fibonacci sphere, with its six poles so the box is kept
+    phi, z = k * math.pi * (3 - math.sqrt(5)), 1 - 2 * k / n
+    sphere = np.c_[np.sqrt(1 - z**2) * np.cos(phi), np.sqrt(1 - z**2) * np.sin(phi), z]
+    sphere = np.r_[sphere, np.eye(3), -np.eye(3)] * r
+    return convex_block((inner[:, None, :] + sphere[None]).reshape(-1, 3))
+
+
 def _stations(rows: list[tuple[float, float, float, float]]) -> np.ndarray:
     """(4·K, 3) corner points of stations (x, z_low, z_high, half width)."""
     return np.array([(x, s * hw, z) for x, zl, zh, hw in rows for s in (-1, 1)
@@ -66,12 +91,14 @@ def _stations(rows: list[tuple[float, float, float, float]]) -> np.ndarray:
 
 
 def generate_block_car(seed: int, dims: tuple[float, float, float] | None = None,
-                       cabin: str | None = None) -> CarMesh:
+                       cabin: str | None = None, rounding: float = 0.0) -> CarMesh:
     """One car of blocks, deterministic given ``seed`` (see the module docs).
 
     Args:
         dims: (l, w, h) metres; drawn from the KITTI fit when None.
         cabin: one of :data:`CABINS`; drawn when None.
+        rounding: the radius of the body's and the cabin's edges, as a share of the height
+            (0: sharp; :func:`generate_rounded_car`).
 
     Returns:
         A :class:`CarMesh` exactly inside its ``l × w × h`` box (x forward, z up); parts 0 the
@@ -117,7 +144,10 @@ def generate_block_car(seed: int, dims: tuple[float, float, float] | None = None
     cab = _stations([(xr, z_cab, z_cab, c_hw), (xf, z_cab, z_cab, c_hw),
                      (xr_top, top, top, c_hw * (1 - rng.uniform(0.05, 0.25))),
                      (xf_top, top, top, c_hw * (1 - rng.uniform(0.05, 0.25)))])
-    parts = [convex_block(body), convex_block(cab)]
+    if rounding > 0:
+        parts = [rounded_block(body, rounding * h), rounded_block(cab, rounding * h)]
+    else:
+        parts = [convex_block(body), convex_block(cab)]
     kinds = [0, CABIN]
     r = float(np.clip(rng.uniform(0.17, 0.25) * h, 0.25, 0.42))
     t_w = rng.uniform(0.16, 0.25)
@@ -148,16 +178,28 @@ def generate_block_car(seed: int, dims: tuple[float, float, float] | None = None
                  vertices[triangles[:, 2]] - vertices[triangles[:, 0]])
     nz = np.abs(n[:, 2]) / np.maximum(np.linalg.norm(n, axis=1), 1e-12)
     glass = (part == CABIN) & (nz < 0.9)
-    return CarMesh(vertices, triangles, part, (float(l), float(w), float(h)), f"blocks-{cabin}",
-                   seed, glass)
+    style = f"{ROUNDED if rounding > 0 else GENERATOR}-{cabin}"
+    return CarMesh(vertices, triangles, part, (float(l), float(w), float(h)), style, seed, glass)
+
+
+def generate_rounded_car(seed: int, dims: tuple[float, float, float] | None = None,
+                         cabin: str | None = None) -> CarMesh:
+    """:func:`generate_block_car`'s car of ``seed`` with its blocks rounded: a radius of
+    0.06–0.16 of the height (from a stream of its own), style ``rounded-<cabin>``."""
+    rounding = float(np.random.default_rng([seed, 0x40D]).uniform(0.06, 0.16))
+    return generate_block_car(seed, dims, cabin, rounding)
 
 
 class BlockCars:
-    """A simulated sequence's cars from :func:`generate_block_car` (a
-    :class:`~kittishape.sim.sequence.CarSource`; ``kittishape simulate --generator blocks``)."""
+    """A simulated sequence's cars from :func:`generate_block_car`, or with ``rounded`` from
+    :func:`generate_rounded_car` (a :class:`~kittishape.sim.sequence.CarSource`; ``kittishape
+    simulate --generator blocks`` / ``rounded``)."""
+
+    def __init__(self, rounded: bool = False) -> None:
+        self.generator = ROUNDED if rounded else GENERATOR
 
     def make(self, i: int, seed: int) -> CarMesh:
-        return generate_block_car(seed)
+        return car_generator(self.generator)[0](seed)
 
     def truth(self, car: CarMesh, n: int, seed: int) -> np.ndarray:
         from kittishape.sim.shapes import ground_truth_points
@@ -165,4 +207,4 @@ class BlockCars:
         return ground_truth_points(car, n, seed=seed)
 
     def info(self, i: int) -> dict:
-        return {"generator": GENERATOR}
+        return {"generator": self.generator}
