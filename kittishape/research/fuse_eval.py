@@ -367,9 +367,10 @@ def quality_figures(results: list[TrackletResult], frame_model: LinearModel | No
 
 
 def fused_table(results: list[TrackletResult]) -> list[dict]:
-    """Rows of the fused-shape table: one per car set (procedural, meshes) present."""
+    """Rows of the fused-shape table: one per car set present (generated cars: procedural,
+    blocks or rounded; meshes)."""
     rows = []
-    for name, sel in (("procedural", [r for r in results if not r.mesh_car]),
+    for name, sel in (("generated", [r for r in results if not r.mesh_car]),
                       ("meshes", [r for r in results if r.mesh_car])):
         if not sel:
             continue
@@ -392,7 +393,7 @@ def fused_table(results: list[TrackletResult]) -> list[dict]:
 
 def mesh_table(results: list[TrackletResult]) -> list[dict]:
     rows = []
-    for name, sel in (("procedural", [r for r in results if not r.mesh_car]),
+    for name, sel in (("generated", [r for r in results if not r.mesh_car]),
                       ("meshes", [r for r in results if r.mesh_car])):
         sel = [r for r in sel if r.mesh]
         if not sel:
