@@ -41,7 +41,7 @@ def simulate(seq, root, n_frames, cars, seed, meshes, generator, overwrite, quie
     if generator in ("blocks", "rounded"):
         from kittishape.sim.blocks import BlockCars
 
-        source = BlockCars(rounded=generator == "rounded")
+        source = BlockCars(generator)
     if meshes is not None:
         from kittishape.datasets.meshes import MeshCars, mesh_files
 

@@ -158,19 +158,26 @@ def frame_features(rows: list[dict[str, str]], outputs: list[np.ndarray],
     for i, r in enumerate(rows):
         rx, ry = num(r["align_rx"]), num(r["align_ry"])
         res = float(fused.residual[i])
+        cross, unseen = _seen_terms(obs, outputs[i])
         base[i] = [math.log(max(float(r["n_points"]), 1.0)), _log(fid[i][0]), fut[i],
                    _log(cons[i]), _log(float(fused.agreement[i])),
                    math.log(res + 1e-4) if math.isfinite(res) else math.nan,
                    1.0 if rx == 0.0 and ry == 0.0 else 0.0,
                    math.log(max(math.hypot(num(r["x"]), num(r["z"])), 0.5)),
-                   _log(1e4 * float(nn_sq_np(obs, outputs[i]).mean())) if len(obs)
-                   else math.nan,
-                   _log(float((nn_sq_np(outputs[i], obs) > SEEN_RADIUS**2).mean()))
-                   if len(obs) else math.nan]
+                   cross, unseen]
     seen = np.isfinite(base)
     trk = np.where(seen.any(0), np.where(seen, base, 0.0).sum(0) / np.maximum(seen.sum(0), 1),
                    np.nan)
     return np.c_[base, np.broadcast_to(trk, base.shape)]
+
+
+def _seen_terms(obs: np.ndarray, output: np.ndarray) -> tuple[float, float]:
+    """(log_cross, log_unseen) of one output (M, 3) against the registered crops (K, 3); NaN
+    without crop points."""
+    if not len(obs):
+        return math.nan, math.nan
+    return (_log(1e4 * float(nn_sq_np(obs, output).mean())),
+            _log(float((nn_sq_np(output, obs) > SEEN_RADIUS**2).mean())))
 
 
 def num(v: str | None) -> float:

@@ -69,19 +69,28 @@ def convex_block(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return v, t.astype(np.int32)
 
 
-def rounded_block(points: np.ndarray, radius: float, n: int = 26) -> tuple[np.ndarray, np.ndarray]:
+def _fibonacci_sphere(n: int = 26) -> np.ndarray:
+    """(n + 6, 3) unit vectors: a Fibonacci sphere and its six poles (they keep a box's faces)."""
+    k = np.arange(n) + 0.5
+    phi, z = k * math.pi * (3 - math.sqrt(5)), 1 - 2 * k / n
+    ring = np.sqrt(1 - z**2)
+    return np.r_[np.c_[ring * np.cos(phi), ring * np.sin(phi), z], np.eye(3), -np.eye(3)]
+
+
+_SPHERE = _fibonacci_sphere()
+
+
+def rounded_block(points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """:func:`convex_block` of (N, 3) ``points`` with edges and corners rounded by ``radius``
-    (metres): the hull of spheres (``n`` points each) at the points pulled in per axis by the
-    radius, so that its bounding box is the points' own."""
+    (metres; 0: sharp): the hull of spheres at the points pulled in per axis by the radius, so
+    that its bounding box is the points' own."""
+    if radius <= 0:
+        return convex_block(points)
     lo, hi = points.min(0), points.max(0)
     mid, half = (lo + hi) / 2, (hi - lo) / 2
     r = min(radius, 0.45 * float(half.min()))
     inner = mid + (points - mid) * (half - r) / np.maximum(half, 1e-9)
-    k = np.arange(n) + 0.5  # a Fibonacci sphere, with its six poles so the box is kept
-    phi, z = k * math.pi * (3 - math.sqrt(5)), 1 - 2 * k / n
-    sphere = np.c_[np.sqrt(1 - z**2) * np.cos(phi), np.sqrt(1 - z**2) * np.sin(phi), z]
-    sphere = np.r_[sphere, np.eye(3), -np.eye(3)] * r
-    return convex_block((inner[:, None, :] + sphere[None]).reshape(-1, 3))
+    return convex_block((inner[:, None, :] + r * _SPHERE[None]).reshape(-1, 3))
 
 
 def _stations(rows: list[tuple[float, float, float, float]]) -> np.ndarray:
@@ -144,10 +153,7 @@ def generate_block_car(seed: int, dims: tuple[float, float, float] | None = None
     cab = _stations([(xr, z_cab, z_cab, c_hw), (xf, z_cab, z_cab, c_hw),
                      (xr_top, top, top, c_hw * (1 - rng.uniform(0.05, 0.25))),
                      (xf_top, top, top, c_hw * (1 - rng.uniform(0.05, 0.25)))])
-    if rounding > 0:
-        parts = [rounded_block(body, rounding * h), rounded_block(cab, rounding * h)]
-    else:
-        parts = [convex_block(body), convex_block(cab)]
+    parts = [rounded_block(body, rounding * h), rounded_block(cab, rounding * h)]
     kinds = [0, CABIN]
     r = float(np.clip(rng.uniform(0.17, 0.25) * h, 0.25, 0.42))
     t_w = rng.uniform(0.16, 0.25)
@@ -191,15 +197,16 @@ def generate_rounded_car(seed: int, dims: tuple[float, float, float] | None = No
 
 
 class BlockCars:
-    """A simulated sequence's cars from :func:`generate_block_car`, or with ``rounded`` from
-    :func:`generate_rounded_car` (a :class:`~kittishape.sim.sequence.CarSource`; ``kittishape
-    simulate --generator blocks`` / ``rounded``)."""
+    """A simulated sequence's cars of ``generator`` (:data:`GENERATOR` or :data:`ROUNDED`; a
+    :class:`~kittishape.sim.sequence.CarSource`; ``kittishape simulate --generator blocks`` /
+    ``rounded``)."""
 
-    def __init__(self, rounded: bool = False) -> None:
-        self.generator = ROUNDED if rounded else GENERATOR
+    def __init__(self, generator: str = GENERATOR) -> None:
+        self.generator = generator
+        self._make = car_generator(generator)[0]
 
     def make(self, i: int, seed: int) -> CarMesh:
-        return car_generator(self.generator)[0](seed)
+        return self._make(seed)
 
     def truth(self, car: CarMesh, n: int, seed: int) -> np.ndarray:
         from kittishape.sim.shapes import ground_truth_points
