@@ -81,7 +81,7 @@ def export(run_dirs, fmt, out, seq, min_quality, box, overwrite, quiet) -> None:
 @click.command("fuse-eval")
 @click.option("--fit", "fit_runs", multiple=True, type=click.Path(path_type=Path),
               help="Runs on simulated sequences the quality models are fitted on (e.g. "
-                   "procedural, blocks, rounded cars: one kind per --fit); repeatable.")
+                   "procedural, blocks, rounded, beyond cars: one kind per --fit); repeatable.")
 @click.option("--report", "report_runs", multiple=True, type=click.Path(path_type=Path),
               help="Runs on simulated sequences the figures are reported on (e.g. the "
                    "validation meshes'); repeatable.")

@@ -19,17 +19,18 @@ import click
 @click.option("--meshes", type=click.Path(path_type=Path), default=None,
               help="Folder of car meshes (*.obj, e.g. ../shared/data/meshes; validation only) "
                    "driven instead of procedural cars, in turn from the sequence number on.")
-@click.option("--generator", type=click.Choice(["procedural", "blocks", "rounded"]),
+@click.option("--generator", type=click.Choice(["procedural", "blocks", "rounded", "beyond"]),
               default="procedural", show_default=True,
-              help="The cars' generator: the training cars', or cars of convex blocks, sharp or "
-                   "with rounded edges (kittishape.sim.blocks: never trained on; for fitting the "
-                   "quality calibration).")
+              help="The cars' generator: the training cars'; cars of convex blocks, sharp or "
+                   "with rounded edges (kittishape.sim.blocks); or the training cars' lofts in "
+                   "proportions beyond their training ranges. The last three are never trained "
+                   "on: they fit the quality calibration.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing sequence of that number.")
 @click.option("--quiet", "-q", is_flag=True)
 def simulate(seq, root, n_frames, cars, seed, meshes, generator, overwrite, quiet) -> None:
     """Simulate a KITTI tracking sequence: HDL-64E scans of procedural cars (or of --meshes, or
-    of --generator blocks / rounded), calib, ground-truth labels, AB3DMOT-like tracker output
-    and the true complete shape of every track."""
+    of --generator blocks / rounded / beyond), calib, ground-truth labels, AB3DMOT-like tracker
+    output and the true complete shape of every track."""
     from kittishape import progress
     from kittishape.sim.sequence import check_new_sequence, simulate_sequence
 
@@ -38,10 +39,10 @@ def simulate(seq, root, n_frames, cars, seed, meshes, generator, overwrite, quie
         from kittishape.errors import UserError
 
         raise UserError("--meshes and --generator exclude each other")
-    if generator in ("blocks", "rounded"):
-        from kittishape.sim.blocks import BlockCars
+    if generator != "procedural":
+        from kittishape.sim.blocks import GeneratedCars
 
-        source = BlockCars(generator)
+        source = GeneratedCars(generator)
     if meshes is not None:
         from kittishape.datasets.meshes import MeshCars, mesh_files
 
@@ -156,10 +157,10 @@ def make_data(out, n_train, n_val, n_test, seed, workers, dense, quiet) -> None:
               show_default=True)
 @click.option("--count", type=click.IntRange(1), default=36, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--generator", type=click.Choice(["procedural", "blocks", "rounded"]),
+@click.option("--generator", type=click.Choice(["procedural", "blocks", "rounded", "beyond"]),
               default="procedural", show_default=True,
-              help="The training cars' generator, or the blocks ones, sharp or rounded "
-                   "(kittishape.sim.blocks: never trained on).")
+              help="The training cars' generator; the blocks ones, sharp or rounded; or the "
+                   "training lofts beyond their ranges (the last three never trained on).")
 def gallery(out, count, seed, generator) -> None:
     """Render a gallery PNG of generated cars (3/4 views, wheels dark, mirrors red)."""
     from kittishape.research.sim_report import write_gallery

@@ -1,5 +1,6 @@
-"""The blocks generators (kittishape.sim.blocks): closed cars in their box, seeded, unlike the
-training cars, sharp or rounded, and simulated sequences whose truth rebuilds them."""
+"""The generators of cars never trained on (kittishape.sim.blocks; the training lofts drawn
+beyond their ranges): closed cars in their box, seeded, unlike the training cars, and simulated
+sequences whose truth rebuilds them."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from kittishape.cli.main import cli
 
 from kittishape.neighbours.search import chamfer_np, nn_sq_np
 from kittishape.sim.blocks import CABIN, CABINS, generate_block_car, generate_rounded_car
-from kittishape.sim.shapes import generate_car, ground_truth_points
+from kittishape.sim.shapes import _draw, generate_car, ground_truth_points
 
 
 @pytest.mark.parametrize("kind", ["blocks", "rounded"])
@@ -63,9 +64,11 @@ def test_rounded_cars_are_the_block_cars_with_their_edges_rounded():
             assert np.median(np.sqrt(nn_sq_np(v, r))) > 0.02 * sharp.dims[2]
 
 
-def test_block_cars_lie_outside_the_training_cars():
-    """A block car is further from its nearest training car than a new training car is
-    (normalised CD to the nearest of eight), by a clear margin."""
+@pytest.mark.parametrize("make, margin", [(generate_block_car, 1.4),
+                                          (lambda s: generate_car(s, beyond=True), 1.2)])
+def test_other_cars_lie_outside_the_training_cars(make, margin):
+    """A block car, or a loft beyond the training ranges, is further from its nearest training
+    car than a new training car is (normalised CD to the nearest of eight), by a clear margin."""
     def points(car):
         return ground_truth_points(car, 512, seed=0) / math.sqrt(sum(x * x for x in car.dims))
 
@@ -75,11 +78,33 @@ def test_block_cars_lie_outside_the_training_cars():
         return min(chamfer_np(p, r) for r in ref)
 
     new_training = [nearest(points(generate_car(2000 + k))) for k in range(5)]
-    blocks = [nearest(points(generate_block_car(3000 + k))) for k in range(5)]
-    assert np.median(blocks) > 1.4 * np.median(new_training)
+    other = [nearest(points(make(3000 + k))) for k in range(5)]
+    assert np.median(other) > margin * np.median(new_training)
 
 
-@pytest.mark.parametrize("kind", ["blocks", "rounded"])
+def test_beyond_draws_lie_in_the_bands_outside_the_training_range():
+    rng = np.random.default_rng(0)
+    v = _draw(rng, 2.0, 4.0, 4000, beyond=True)
+    assert ((v >= 1.0) & (v <= 2.0) | (v >= 4.0) & (v <= 5.0)).all()
+    assert 0.45 < (v < 3.0).mean() < 0.55
+    assert (_draw(rng, 2.0, 4.0, 4000, beyond=True, limits=(1.5, 4.5)) >= 1.5).all()
+    a, b = np.random.default_rng(7), np.random.default_rng(7)
+    assert _draw(a, 2.0, 4.0) == b.uniform(2.0, 4.0)  # the training cars' draws, unchanged
+
+
+def test_beyond_cars_are_the_training_lofts_in_their_box():
+    """The same seed gives the same box and style as the training car, in the box, another
+    shape."""
+    for seed in range(12):
+        car, train = generate_car(seed, beyond=True), generate_car(seed)
+        assert car.dims == train.dims and car.style == f"beyond-{train.style}"
+        d = np.array(car.dims)
+        assert (car.vertices.min(0) >= -d / 2 - 1e-9).all()
+        assert (car.vertices.max(0) <= d / 2 + 1e-9).all()
+        assert not np.array_equal(car.vertices, train.vertices)
+
+
+@pytest.mark.parametrize("kind", ["blocks", "rounded", "beyond"])
 def test_simulate_blocks_stores_cars_that_the_truth_rebuilds(tmp_path, kind):
     from kittishape.research.fuse_truth import DenseTruth
 

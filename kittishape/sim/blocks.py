@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 
@@ -37,7 +38,8 @@ from kittishape.sim.shapes import (
 
 GENERATOR = "blocks"
 ROUNDED = "rounded"
-GENERATORS = ("procedural", GENERATOR, ROUNDED)  # the training cars' generator, and these two
+BEYOND = "beyond"  # the training lofts drawn outside their ranges (kittishape.sim.shapes)
+GENERATORS = ("procedural", GENERATOR, ROUNDED, BEYOND)  # the training cars', and three others
 CABINS = ("three-box", "two-box", "one-box", "pickup")
 CABIN = 4  # CarMesh part kind of the cabin block (its own kind: the truth drops what it hides)
 
@@ -50,6 +52,8 @@ def car_generator(name: str) -> tuple[Callable[[int], CarMesh], str]:
         return generate_block_car, "kittishape.sim.blocks"
     if name == ROUNDED:
         return generate_rounded_car, "kittishape.sim.blocks"
+    if name == BEYOND:
+        return partial(generate_car, beyond=True), "kittishape.sim.shapes (beyond)"
     raise UserError(f"unknown car generator {name!r} (one of {', '.join(GENERATORS)})")
 
 
@@ -196,10 +200,10 @@ def generate_rounded_car(seed: int, dims: tuple[float, float, float] | None = No
     return generate_block_car(seed, dims, cabin, rounding)
 
 
-class BlockCars:
-    """A simulated sequence's cars of ``generator`` (:data:`GENERATOR` or :data:`ROUNDED`; a
-    :class:`~kittishape.sim.sequence.CarSource`; ``kittishape simulate --generator blocks`` /
-    ``rounded``)."""
+class GeneratedCars:
+    """A simulated sequence's cars of ``generator`` (one of :data:`GENERATORS` but the training
+    cars': a :class:`~kittishape.sim.sequence.CarSource`; ``kittishape simulate --generator
+    blocks`` / ``rounded`` / ``beyond``)."""
 
     def __init__(self, generator: str = GENERATOR) -> None:
         self.generator = generator

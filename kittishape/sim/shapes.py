@@ -8,6 +8,11 @@ a monotone warp of the profile), roof and nose heights, how much of each end is 
 taper, section squareness, tumblehome, ride height, wheel size and track, and bumpers.
 Dimensions are drawn from a normal fit to the per-track ``h w l`` of every Car in KITTI's 21
 tracking training sequences (:data:`KITTI_CAR_DIMS`, refit by ``kittishape sim-dims``).
+
+With ``beyond=True`` (``kittishape simulate --generator beyond``) every one of those shape
+parameters is drawn instead from the bands just outside its training range (half the range's
+width on either side): lofts of the training cars' kind in proportions the network never saw,
+a fourth kind of car for fitting the quality calibration; never for training.
 """
 
 from __future__ import annotations
@@ -122,29 +127,47 @@ def _style_for(h: float, l: float, rng: np.random.Generator) -> str:
     return names[rng.choice(len(names), p=p / p.sum())]
 
 
+def _draw(rng: np.random.Generator, lo: float, hi: float, size: int | None = None,
+          beyond: bool = False, limits: tuple[float, float] | None = None):
+    """``rng.uniform(lo, hi, size)``; with ``beyond``, uniform over the two bands of half the
+    range's width just outside ``[lo, hi]`` (either side with equal odds), clipped to
+    ``limits``."""
+    if not beyond:
+        return rng.uniform(lo, hi, size)
+    u = rng.uniform(0.0, (hi - lo) / 2, size)
+    v = np.where(rng.random(size) < 0.5, lo - u, hi + u)
+    if limits is not None:
+        v = np.clip(v, *limits)
+    return v if size is not None else float(v)
+
+
 def _ring_grid(n: int) -> np.ndarray:
     return np.linspace(0.0, 2 * np.pi, n, endpoint=False)
 
 
 def generate_car(seed: int, dims: tuple[float, float, float] | None = None,
-                 style: str | None = None, nx: int = 56, nr: int = 36) -> CarMesh:
+                 style: str | None = None, nx: int = 56, nr: int = 36,
+                 beyond: bool = False) -> CarMesh:
     """Generate one car mesh deterministically from ``seed``.
 
     Args:
         dims: (l, w, h) metres; drawn from the KITTI fit when None.
         style: one of :data:`STYLE_NAMES`; chosen from the dims when None.
         nx, nr: cross-sections along the length and vertices per section.
+        beyond: draw the shape parameters outside their training ranges (module docs); the
+            style is then ``beyond-<style>``.
     """
     rng = np.random.default_rng(seed)
     l, w, h = dims if dims is not None else sample_dims(rng)
     style = style or _style_for(h, l, rng)
     prof = np.array(STYLES[style], dtype=np.float64)
-    prof[1:-1, 0] += rng.uniform(-0.025, 0.025, len(prof) - 2)
+    prof[1:-1, 0] += _draw(rng, -0.025, 0.025, len(prof) - 2, beyond)
     # proportions: a monotone warp moves hood, cabin and tail along the length (|a·π| < 1)
-    warp = rng.uniform(-0.06, 0.06)
+    warp = _draw(rng, -0.06, 0.06, None, beyond)
     prof[:, 0] = prof[:, 0] + warp * np.sin(np.pi * prof[:, 0])
-    prof[:, 1] = np.clip(prof[:, 1] + rng.uniform(-0.04, 0.04, len(prof)), 0.33, 1.0)
-    prof[[0, -1], 1] = np.clip(prof[[0, -1], 1] + rng.uniform(-0.06, 0.06, 2), 0.33, 0.62)
+    prof[:, 1] = np.clip(prof[:, 1] + _draw(rng, -0.04, 0.04, len(prof), beyond), 0.33, 1.0)
+    prof[[0, -1], 1] = np.clip(prof[[0, -1], 1] + _draw(rng, -0.06, 0.06, 2, beyond), 0.33,
+                               0.62)
     prof[np.argmax(prof[:, 1]), 1] = 1.0  # the roof touches the box top
     prof[:, 0] = np.maximum.accumulate(prof[:, 0])
 
@@ -152,17 +175,22 @@ def generate_car(seed: int, dims: tuple[float, float, float] | None = None,
     mirror_out = 0.07 if mirrors else 0.0
     half_w = w / 2 - mirror_out
     tall = style in ("suv", "van", "pickup", "crossover", "mpv")
-    clearance = rng.uniform(0.12, 0.2) * h if tall else rng.uniform(0.07, 0.15) * h
-    belt = rng.uniform(0.48, 0.64)
-    tumble = rng.uniform(0.08, 0.32)
-    boxy = rng.uniform(2.4, 5.0)  # superellipse exponent of the sections
-    corner = rng.uniform(0.62, 0.88)  # plan-view width left at the bumpers
-    rounded = rng.uniform(0.74, 0.88)  # where along each half-length the ends start to round
-    r_wheel = float(np.clip(rng.uniform(0.18, 0.27) * h, 0.26, 0.45))
-    t_wheel = rng.uniform(0.17, 0.26)
-    wheelbase = rng.uniform(0.55, 0.66) * l
-    x_mid = rng.uniform(-0.04, 0.03) * l  # wheelbase centre (front overhang differs from rear)
-    wheel_x = (x_mid - wheelbase / 2, x_mid + wheelbase / 2)
+    clearance = (_draw(rng, 0.12, 0.2, None, beyond) if tall
+                 else _draw(rng, 0.07, 0.15, None, beyond, (0.03, 1.0))) * h
+    belt = _draw(rng, 0.48, 0.64, None, beyond)
+    tumble = _draw(rng, 0.08, 0.32, None, beyond, (0.0, 1.0))
+    boxy = _draw(rng, 2.4, 5.0, None, beyond, (1.6, 8.0))  # superellipse exponent of the sections
+    corner = _draw(rng, 0.62, 0.88, None, beyond, (0.0, 1.0))  # plan-view width left at the bumpers
+    # where along each half-length the ends start to round
+    rounded = _draw(rng, 0.74, 0.88, None, beyond)
+    r_wheel = float(np.clip(_draw(rng, 0.18, 0.27, None, beyond) * h, 0.26, 0.45))
+    t_wheel = _draw(rng, 0.17, 0.26, None, beyond)
+    wheelbase = _draw(rng, 0.55, 0.66, None, beyond, (0.0, 0.68)) * l
+    # the wheelbase's centre: the front overhang differs from the rear
+    x_mid = _draw(rng, -0.04, 0.03, None, beyond, (-0.05, 0.04)) * l
+    room = l / 2 - r_wheel  # the wheels stay inside the length (the training draws always do)
+    wheel_x = tuple(float(np.clip(x, -room, room))
+                    for x in (x_mid - wheelbase / 2, x_mid + wheelbase / 2))
     bumpers = rng.random() < 0.6
     z0 = -h / 2
 
@@ -222,8 +250,8 @@ def generate_car(seed: int, dims: tuple[float, float, float] | None = None,
             kinds.append(np.full(len(t), 2, np.int8))
     if bumpers:
         # a band at each end, proud of the rounded body: the rear and front faces lidar sees
-        depth = rng.uniform(0.06, 0.12)
-        tall_b = rng.uniform(0.12, 0.2) * h
+        depth = _draw(rng, 0.06, 0.12, None, beyond)
+        tall_b = _draw(rng, 0.12, 0.2, None, beyond) * h
         for sign in (-1, 1):
             i_e = 0 if sign < 0 else nx - 1
             z_lo = bottom[i_e] + 0.01
@@ -239,7 +267,8 @@ def generate_car(seed: int, dims: tuple[float, float, float] | None = None,
     vertices, triangles = merge_parts(parts_v, parts_t)
     glass = np.zeros(len(triangles), bool)
     glass[:len(body_t)] = body_glass
-    return CarMesh(vertices, triangles, np.concatenate(kinds), (l, w, h), style, seed, glass)
+    name = f"beyond-{style}" if beyond else style
+    return CarMesh(vertices, triangles, np.concatenate(kinds), (l, w, h), name, seed, glass)
 
 
 def _windows(v: np.ndarray, t: np.ndarray, xs: np.ndarray, top: np.ndarray, z_belt: float,
