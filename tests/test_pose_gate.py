@@ -5,13 +5,23 @@ where it is strong, a tracklet smoothed."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from kittishape.formats.kitti import TrackRow
 from kittishape.geometry.rotations import euler_to_matrix, yaw_of
-from kittishape.methods.pose_gate import CENTRE, FUSED, NETWORK, TRACKER, PoseGate, gate_poses
+from kittishape.methods.pose_gate import (
+    CENTRE,
+    FUSED,
+    HEADING,
+    NETWORK,
+    TRACKER,
+    TRAINED_MAX_DIMS,
+    PoseGate,
+    gate_poses,
+)
 from kittishape.methods.registration import refine_poses, tilt_deg
 from kittishape.sim.shapes import generate_car, ground_truth_points
 from kittishape.tracking.frames import NormalisedFrame
@@ -106,6 +116,44 @@ def test_the_gate_decides_by_points_and_tilt() -> None:
     for i in (3, 4):  # tilted: the network's pose as it is, even from 5 points
         np.testing.assert_array_equal(rg[i], r[i])
         np.testing.assert_array_equal(tg[i], t[i])
+
+
+def test_a_box_beyond_the_training_boxes_keeps_the_tracker_centre() -> None:
+    """A van-sized box (5.5 × 1.9 × 2.2 m): its heading gated as a car's, its centre the
+    tracker's; a car-sized box with the same alignment takes the network's centre; a tilted
+    van keeps the network's pose."""
+    r = euler_to_matrix(np.radians([[0.0, 0.0, 3.0]] * 3))
+    t = np.tile([0.01, -0.02, 0.005], (3, 1))
+    dims = np.array([[3.9, 1.6, 1.5], [5.53, 1.90, 2.20], [5.53, 1.90, 2.20]])
+    rg, tg, dec = gate_poses(r, t, np.array([400, 400, 400]), np.array([True, True, False]),
+                             dims=dims)
+    assert dec == [FUSED, HEADING, NETWORK]
+    (h_car, c_car), (h_van, c_van) = _box(rg[0], tg[0]), _box(rg[1], tg[1])
+    assert abs(h_van - h_car) < 1e-12 and abs(h_van + 1.5) < 1e-9
+    np.testing.assert_allclose(c_van, 0.0, atol=1e-12)
+    assert np.linalg.norm(c_car[:2]) > 0.01
+    np.testing.assert_array_equal(rg[2], r[2])
+    _, _, dec = gate_poses(r, t, np.array([400] * 3), np.array([True] * 3),
+                           PoseGate(max_dims=None), dims)
+    assert dec == [FUSED] * 3
+
+
+def test_the_training_boxes_bound_is_the_training_cars_and_slack() -> None:
+    """TRAINED_MAX_DIMS is the simulator's largest car (sample_dims cuts at the KITTI fit's
+    99th percentiles) enlarged by the box slack the shipped weights were trained with."""
+    import json
+
+    from safetensors import safe_open
+
+    from kittishape.methods.temporal import WEIGHTS_NAME
+    from kittishape.sim.shapes import KITTI_CAR_DIMS
+
+    shipped = Path(__file__).resolve().parents[1] / "weights" / WEIGHTS_NAME
+    with safe_open(str(shipped), "np") as f:
+        info = json.loads(f.metadata()["info"])
+    slack = np.asarray(info["train_config"]["box_slack"], float)
+    h, w, l = KITTI_CAR_DIMS["p99"]
+    np.testing.assert_allclose(TRAINED_MAX_DIMS, np.array([l, w, h]) * (1 + slack))
 
 
 def test_the_smoother_lowers_the_error_of_a_noisy_constant_velocity_track() -> None:

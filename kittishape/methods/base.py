@@ -30,7 +30,8 @@ class Completion:
             (``temporal``: the registration's, before :mod:`kittishape.methods.pose_gate`);
             None: the alignment is the method's own.
         decision: how the alignment was chosen (the gate's ``tracker`` / ``centre`` /
-            ``fused`` / ``network``, or ``smoothed`` offline); empty for methods without a gate.
+            ``fused`` / ``heading`` / ``network``, or ``smoothed`` offline); empty for methods
+            without a gate.
     """
 
     points: np.ndarray

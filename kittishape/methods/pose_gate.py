@@ -21,6 +21,10 @@ heading needs more points than a centre (an edge, against a blob), so each has i
   worse on 0000: 0.076 m against the tracker's 0.050); heading = the tracker's +
   ``yaw_weight`` × the registration's correction from ``yaw_min_points`` crop points on
   (``fused``), the tracker's below (``centre``); levelled, as the tracker's boxes are;
+- an upright box longer, wider or taller than every box the network was trained on
+  (``max_dims``): its heading as above, its centre the tracker's (``heading``). On real
+  crops of a van (5.53 × 1.90 × 2.20 m) the network's centre was two to three times the
+  perturbed box's error at every crop size, while its heading was still the better one;
 - a tilted box (a disturbance no tracker makes, e.g. the paper's ±20°), whatever its points:
   the network's pose, as the registration left it (``network``): a box tilted by the
   disturbance is no prior worth keeping (on real crops under the paper's disturbance the
@@ -43,6 +47,11 @@ import numpy as np
 from kittishape.geometry.rotations import yaw_of
 
 TRACKER, CENTRE, FUSED, NETWORK = "tracker", "centre", "fused", "network"  # the decisions
+HEADING = "heading"  # a box beyond the training boxes: the tracker's centre, the gated heading
+# (l, w, h) m: the training cars' largest (kittishape.sim.shapes.KITTI_CAR_DIMS' 99th
+# percentiles, where sample_dims cuts) × the training's box slack (train --box-slack
+# 0.04,0.10,0.05, weights/README.md): no larger box was ever the network's input
+TRAINED_MAX_DIMS = (4.915 * 1.04, 1.878 * 1.10, 1.911 * 1.05)
 
 
 @dataclass(frozen=True)
@@ -55,6 +64,7 @@ class PoseGate:
     yaw_weight: float = 0.5  # share of the registration's heading correction applied
     centre_weight: float = 1.0  # share of the network's centre shift applied
     tilt_gate_deg: float = 3.0  # a box tilted less than this is upright (a tracker's)
+    max_dims: tuple[float, float, float] | None = TRAINED_MAX_DIMS  # (l, w, h) m; None: off
 
 
 def box_tilt_deg(obj_to_sensor: np.ndarray) -> float:
@@ -73,7 +83,8 @@ def _rz(yaw: np.ndarray) -> np.ndarray:
 
 
 def gate_poses(rot: np.ndarray, trans: np.ndarray, n_points: np.ndarray, upright: np.ndarray,
-               gate: PoseGate = PoseGate()) -> tuple[np.ndarray, np.ndarray, list[str]]:
+               gate: PoseGate = PoseGate(), dims: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """Blend each network alignment with the tracker's (the identity), per the gate.
 
     Args:
@@ -81,10 +92,12 @@ def gate_poses(rot: np.ndarray, trans: np.ndarray, n_points: np.ndarray, upright
             in the tracker box's normalised frame (the tracker's own box: rot = I, t = 0).
         n_points: (B,) distinct points in each crop.
         upright: (B,) whether each box is upright (a tracker's: see the module docstring).
+        dims: (B, 3) each tracker box's l, w, h in metres (None: none is beyond the training
+            boxes).
 
     Returns:
         The gated rotations (B, 3, 3) and translations (B, 3), float64, and each box's decision
-        (``tracker``, ``centre``, ``fused`` or ``network``).
+        (``tracker``, ``centre``, ``fused``, ``heading`` or ``network``).
     """
     r = np.array(rot, np.float64).reshape(-1, 3, 3)
     t = np.array(trans, np.float64).reshape(-1, 3)
@@ -93,8 +106,11 @@ def gate_poses(rot: np.ndarray, trans: np.ndarray, n_points: np.ndarray, upright
     weak = up & (n < gate.min_points)
     fuse = up & ~weak
     turn = n >= gate.yaw_min_points
-    decision = [TRACKER if w else (FUSED if y else CENTRE) if f else NETWORK
-                for w, f, y in zip(weak, fuse, turn)]
+    big = np.zeros(len(n), bool)
+    if dims is not None and gate.max_dims is not None:
+        big = fuse & (np.asarray(dims, np.float64).reshape(-1, 3) > gate.max_dims).any(1)
+    decision = [TRACKER if w else HEADING if g else (FUSED if y else CENTRE) if f else NETWORK
+                for w, f, y, g in zip(weak, fuse, turn, big)]
     r[weak], t[weak] = np.eye(3), 0.0
     if fuse.any():
         # the box in the tracker's frame: axes rotᵀ, centre −rotᵀ t; its heading and centre
@@ -104,6 +120,7 @@ def gate_poses(rot: np.ndarray, trans: np.ndarray, n_points: np.ndarray, upright
         heading = np.where(turn[fuse], gate.yaw_weight, 0.0) * yaw_of(rf.transpose(0, 2, 1))
         centre = -gate.centre_weight * np.einsum("bji,bj->bi", rf, tf)
         centre[:, 2] = 0.0  # the tracker's height (the box frame's z is up)
+        centre[big[fuse]] = 0.0
         rg = _rz(heading).transpose(0, 2, 1)
         r[fuse], t[fuse] = rg, -np.einsum("bij,bj->bi", rg, centre)
     return r, t, decision

@@ -373,7 +373,8 @@ def _fit(root: Path, tracks: Path, out: Path, seqs: list[int], max_dist: float,
     from kittishape.run.pipeline import CompletionPipeline
     from kittishape.tracking.frames import CropConfig
 
-    method = TemporalMethod.from_weights(None, gate=PoseGate(min_points=0, yaw_min_points=0))
+    method = TemporalMethod.from_weights(
+        None, gate=PoseGate(min_points=0, yaw_min_points=0, max_dims=None))
     folder = Path(out) / "runs" / "gate-open"
     matched = {}
     for seq in seqs:

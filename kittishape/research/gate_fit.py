@@ -1,10 +1,10 @@
 """Fit the pose gate's thresholds on one real sequence and confirm them on the other.
 
 From one ``complete`` run whose gate lets every box through (``PoseGate(min_points=0,
-yaw_min_points=0)``: each box's network pose in ``net_*``, and whether its input was upright
-in ``gate``: ``fused`` upright, ``network`` tilted), the boxes any gate setting would give are
-recomputed exactly (:func:`gate_boxes`: the gate is linear in the centre and, about the box's
-vertical, in the heading), so a grid of settings costs no network runs.
+yaw_min_points=0, max_dims=None)``: each box's network pose in ``net_*``, and whether its input
+was upright in ``gate``: ``fused`` upright, ``network`` tilted), the boxes any gate setting
+would give are recomputed exactly (:func:`gate_boxes`: the gate is linear in the centre and,
+about the box's vertical, in the heading), so a grid of settings costs no network runs.
 
 The criterion, on the fit sequence: among the settings for which every crop-points bin with at
 least ``min_bin`` boxes has mean and median errors not above the tracker's (the issue's
