@@ -231,3 +231,28 @@ def test_evaluate_crops_command_end_to_end(tmp_path, tiny_calib) -> None:
     assert 0.3 < t.loc[("kitti", "perturbed box"), "yaw_deg_mean"] < 3.0
     assert 8.0 < t.loc[("paper", "perturbed box"), "rot_deg_mean"] < 30.0
     assert t.loc[("paper", "perturbed box"), "boxes"] == 3 * 2 * 6
+    c = pd.read_csv(out / "crops_classes.csv", dtype={"seq": str}).set_index(
+        ["model", "type", "source"])
+    assert c.loc[("paper", "Car", "perturbed box"), "boxes"] == 3 * 2 * 6
+    assert c.loc[("kitti", "Car", "temporal"), "centre_m_mean"] == pytest.approx(
+        t.loc[("kitti", "temporal"), "centre_m_mean"])
+    assert "**By label class**" in (out / "crops_tables.md").read_text()
+
+
+def test_class_tables_split_the_error_by_kind_of_vehicle() -> None:
+    """A van whose refined centre is three times its perturbed box's, cars level: the ratio
+    per class, per sequence and pooled."""
+    from kittishape.research.eval_real_crops import PERTURBED, class_tables
+
+    rows = []
+    for seq, n_car in (("0000", 4), ("0012", 2)):
+        for i in range(n_car + 1):
+            kind = "Van" if i == n_car else "Car"
+            for source, err in ((PERTURBED, 0.1), ("temporal", 0.3 if kind == "Van" else 0.1)):
+                rows.append({"seq": seq, "model": "kitti", "type": kind, "source": source,
+                             "centre_m": err, "yaw_deg": 1.0, "rot_deg": 1.0})
+    t = class_tables(pd.DataFrame(rows)).set_index(["seq", "type", "source"])
+    assert t.loc[("0000", "Van", "temporal"), "centre_m_ratio"] == pytest.approx(3.0)
+    assert t.loc[("0000", "Car", "temporal"), "centre_m_ratio"] == pytest.approx(1.0)
+    assert t.loc[("pooled", "Car", "temporal"), "boxes"] == 6
+    assert t.loc[("pooled", "Van", PERTURBED), "boxes"] == 2

@@ -202,6 +202,7 @@ def run_protocol(root: Path, seqs: list[int], specs: list[str], draws: int = 20,
                             for (c, nf), comp in zip(chunk, comps):
                                 base = {"seq": f"{seq:04d}", "model": c.model, "draw": c.draw,
                                         "tracklet": c.key, "frame": frame, "gt_id": c.gt_id,
+                                        "type": c.truth[frame].type,
                                         "n_points": nf.n_observed,
                                         "range_m": math.hypot(c.truth[frame].x,
                                                               c.truth[frame].z)}
@@ -282,6 +283,35 @@ def protocol_tables(records: pd.DataFrame) -> pd.DataFrame:
     return t.reset_index(drop=True)
 
 
+def class_tables(records: pd.DataFrame) -> pd.DataFrame:
+    """Per sequence (and ``pooled``), model, label class (Car, Van) and source: boxes, mean
+    centre, yaw and rotation errors, and the centre's mean over the perturbed box's: where the
+    error is a kind of vehicle, not a crop size (0000's van, docs/history.md)."""
+    df = records.copy()
+    if df.seq.nunique() > 1:
+        df = pd.concat([df, df.assign(seq="pooled")])
+    keys = ["seq", "model", "type", "source"]
+    g = df.groupby(keys, sort=False)
+    t = g[["centre_m", "yaw_deg", "rot_deg"]].mean().add_suffix("_mean")
+    t.insert(0, "boxes", g.size())
+    t = t.reset_index()
+    ref = t[t.source == PERTURBED].set_index(keys[:3])["centre_m_mean"]
+    t["centre_m_ratio"] = (t.centre_m_mean.to_numpy()
+                           / ref.reindex(pd.MultiIndex.from_frame(t[keys[:3]])).to_numpy())
+    return t
+
+
+def markdown_classes(table: pd.DataFrame) -> str:
+    """:func:`class_tables` as one markdown table."""
+    lines = ["**By label class**", "",
+             "| sequence | error | class | source | boxes | centre m (× perturbed) | yaw ° | "
+             "rotation ° |", "|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r.seq} | {r.model} | {r.type} | {r.source} | {r.boxes} | "
+              f"{r.centre_m_mean:.3f} ({r.centre_m_ratio:.2f}) | {r.yaw_deg_mean:.2f} | "
+              f"{r.rot_deg_mean:.2f} |" for r in table.itertuples(index=False)]
+    return "\n".join([*lines, ""])
+
+
 def markdown_protocol(table: pd.DataFrame) -> str:
     """The protocol's tables as markdown, one per sequence and model."""
     lines = []
@@ -301,7 +331,7 @@ def markdown_protocol(table: pd.DataFrame) -> str:
 
 
 
-OUTPUTS = ("crops_records.csv", "crops_tables.csv", "crops_tables.md")
+OUTPUTS = ("crops_records.csv", "crops_tables.csv", "crops_classes.csv", "crops_tables.md")
 
 
 def label_sequences(root: Path, split: str = "training") -> list[int]:
@@ -334,11 +364,13 @@ def evaluate_crops(root: Path, out: Path, seqs: list[int] | None, specs: tuple[s
                         if missing else f"no sequence under {root} has scans and label_02")
     records = run_protocol(root, seqs, list(specs), draws, tuple(models), seed, batch_size,
                            note, quiet, extent)
-    tables = protocol_tables(records)
-    md = markdown_protocol(tables)
+    tables, classes = protocol_tables(records), class_tables(records)
+    md = markdown_protocol(tables) + "\n" + markdown_classes(classes)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "crops_records.csv", records.to_csv(index=False,
                                                                 float_format="%.6g"))
     atomic_write_text(out / "crops_tables.csv", tables.to_csv(index=False, float_format="%.6g"))
+    atomic_write_text(out / "crops_classes.csv", classes.to_csv(index=False,
+                                                                float_format="%.6g"))
     atomic_write_text(out / "crops_tables.md", md)
-    return {"records": records, "tables": tables, "markdown": md}
+    return {"records": records, "tables": tables, "classes": classes, "markdown": md}
