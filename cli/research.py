@@ -349,7 +349,8 @@ def evaluate_crops(real_root, seq_spec, draws, errors, methods, out, box_extent,
                    seed, overwrite, quiet) -> None:
     """Real crops with known truth: every labelled Car / Van box of real sequences seen
     through boxes of an error model, completed and refined, scored against the label box by
-    crop points. Writes crops_tables.csv / .md and crops_records.csv."""
+    crop points and by label class. Writes crops_tables.csv / .md, crops_classes.csv and
+    crops_records.csv."""
     from kittishape import progress
     from kittishape.research.eval_real_crops import evaluate_crops as run
     from kittishape.research.eval_real_crops import label_sequences
