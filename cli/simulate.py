@@ -8,6 +8,9 @@ from pathlib import Path
 
 import click
 
+# kittishape.sim.blocks.GENERATORS, spelled out so that --help does not import the simulator
+GENERATORS = ("procedural", "blocks", "rounded", "beyond")
+
 
 @click.command()
 @click.option("--seq", type=int, required=True, help="Sequence number to write (17 -> 0017).")
@@ -19,7 +22,7 @@ import click
 @click.option("--meshes", type=click.Path(path_type=Path), default=None,
               help="Folder of car meshes (*.obj, e.g. ../shared/data/meshes; validation only) "
                    "driven instead of procedural cars, in turn from the sequence number on.")
-@click.option("--generator", type=click.Choice(["procedural", "blocks", "rounded", "beyond"]),
+@click.option("--generator", type=click.Choice(GENERATORS),
               default="procedural", show_default=True,
               help="The cars' generator: the training cars'; cars of convex blocks, sharp or "
                    "with rounded edges (kittishape.sim.blocks); or the training cars' lofts in "
@@ -157,7 +160,7 @@ def make_data(out, n_train, n_val, n_test, seed, workers, dense, quiet) -> None:
               show_default=True)
 @click.option("--count", type=click.IntRange(1), default=36, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--generator", type=click.Choice(["procedural", "blocks", "rounded", "beyond"]),
+@click.option("--generator", type=click.Choice(GENERATORS),
               default="procedural", show_default=True,
               help="The training cars' generator; the blocks ones, sharp or rounded; or the "
                    "training lofts beyond their ranges (the last three never trained on).")

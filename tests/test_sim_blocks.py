@@ -127,3 +127,11 @@ def test_simulate_refuses_meshes_with_another_generator(tmp_path):
     res = CliRunner().invoke(cli, ["simulate", "--seq", "1", "--out", str(tmp_path),
                                    "--meshes", str(tmp_path), "--generator", "blocks"])
     assert res.exit_code == 2 and "exclude" in res.output
+
+
+def test_the_cli_offers_every_generator():
+    from kittishape.cli.simulate import GENERATORS as OFFERED
+
+    from kittishape.sim.blocks import GENERATORS
+
+    assert OFFERED == GENERATORS

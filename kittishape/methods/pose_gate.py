@@ -118,9 +118,10 @@ def gate_poses(rot: np.ndarray, trans: np.ndarray, n_points: np.ndarray, upright
         # alignment
         rf, tf = r[fuse], t[fuse]
         heading = np.where(turn[fuse], gate.yaw_weight, 0.0) * yaw_of(rf.transpose(0, 2, 1))
-        centre = -gate.centre_weight * np.einsum("bji,bj->bi", rf, tf)
+        # a box beyond the training boxes takes none of the network's shift
+        weight = np.where(big[fuse], 0.0, gate.centre_weight)[:, None]
+        centre = -weight * np.einsum("bji,bj->bi", rf, tf)
         centre[:, 2] = 0.0  # the tracker's height (the box frame's z is up)
-        centre[big[fuse]] = 0.0
         rg = _rz(heading).transpose(0, 2, 1)
         r[fuse], t[fuse] = rg, -np.einsum("bij,bj->bi", rg, centre)
     return r, t, decision

@@ -198,7 +198,7 @@ class TemporalMethod(CompletionMethod):
                 n_obs = [len(s) for s in sources] if n_observed is None else n_observed
                 upright = (box_up if box_up is not None
                            else [tilt_deg(r) < self.gate.tilt_gate_deg for r in r0])
-                dims = (None if frames is None else
+                dims = (None if frames is None or self.gate.max_dims is None else
                         np.array([(f.row.l, f.row.w, f.row.h) for f in frames]))
                 rot[:b], tr[:b], decisions = gate_poses(own[0], own[1], np.asarray(n_obs),
                                                         np.asarray(upright), self.gate, dims)

@@ -256,6 +256,25 @@ def _score(sq, nf: NormalisedFrame, rot: np.ndarray, trans: np.ndarray, truth: T
     return box_errors(sq.calib.velo_to_rect @ nf.obj_to_velo @ box, truth)
 
 
+def _error_table(df: pd.DataFrame, keys: list[str], stats: tuple[str, ...],
+                 ratios: tuple[str, ...]) -> pd.DataFrame:
+    """Per ``keys`` (the last one ``source``): boxes, the ``stats`` of the centre, yaw and
+    rotation errors, and each of ``ratios``' mean over the perturbed box's (``*_ratio``), with
+    ``pooled`` sequences where there are several."""
+    if df.seq.nunique() > 1:
+        df = pd.concat([df, df.assign(seq="pooled")])
+    g = df.groupby(keys, sort=False)
+    t = g[["centre_m", "yaw_deg", "rot_deg"]].agg(list(stats))
+    t.columns = [f"{a}_{b}" for a, b in t.columns]
+    t.insert(0, "boxes", g.size())
+    t = t.reset_index()
+    base = t[t.source == PERTURBED].set_index(keys[:-1])
+    at = pd.MultiIndex.from_frame(t[keys[:-1]])
+    for m in ratios:
+        t[f"{m}_ratio"] = t[f"{m}_mean"].to_numpy() / base[f"{m}_mean"].reindex(at).to_numpy()
+    return t
+
+
 def protocol_tables(records: pd.DataFrame) -> pd.DataFrame:
     """Per sequence (and ``pooled``), model, crop-points bin (and ``all``) and source: boxes,
     mean and median centre, yaw and rotation errors, and each mean over the perturbed box's
@@ -263,17 +282,8 @@ def protocol_tables(records: pd.DataFrame) -> pd.DataFrame:
     df = records.copy()
     df["bin"] = bin_of(df.n_points, POINT_BINS)
     df = pd.concat([df, df.assign(bin="all")])
-    if df.seq.nunique() > 1:
-        df = pd.concat([df, df.assign(seq="pooled")])
-    g = df.groupby(["seq", "model", "bin", "source"], sort=False)
-    t = g[["centre_m", "yaw_deg", "rot_deg"]].agg(["mean", "median"])
-    t.columns = [f"{a}_{b}" for a, b in t.columns]
-    t.insert(0, "boxes", g.size())
-    t = t.reset_index()
-    base = t[t.source == PERTURBED].set_index(["seq", "model", "bin"])
-    for m in ("centre_m", "yaw_deg", "rot_deg"):
-        ref = base[f"{m}_mean"].reindex(pd.MultiIndex.from_frame(t[["seq", "model", "bin"]]))
-        t[f"{m}_ratio"] = t[f"{m}_mean"].to_numpy() / ref.to_numpy()
+    t = _error_table(df, ["seq", "model", "bin", "source"], ("mean", "median"),
+                     ("centre_m", "yaw_deg", "rot_deg"))
     bins = {b[-1]: i for i, b in enumerate(POINT_BINS)} | {"all": len(POINT_BINS)}
     seqs = {s: i for i, s in enumerate([*sorted(records.seq.unique()), "pooled"])}
     src = {s: i for i, s in enumerate(dict.fromkeys(records.source))}
@@ -287,18 +297,7 @@ def class_tables(records: pd.DataFrame) -> pd.DataFrame:
     """Per sequence (and ``pooled``), model, label class (Car, Van) and source: boxes, mean
     centre, yaw and rotation errors, and the centre's mean over the perturbed box's: where the
     error is a kind of vehicle, not a crop size (0000's van, docs/history.md)."""
-    df = records.copy()
-    if df.seq.nunique() > 1:
-        df = pd.concat([df, df.assign(seq="pooled")])
-    keys = ["seq", "model", "type", "source"]
-    g = df.groupby(keys, sort=False)
-    t = g[["centre_m", "yaw_deg", "rot_deg"]].mean().add_suffix("_mean")
-    t.insert(0, "boxes", g.size())
-    t = t.reset_index()
-    ref = t[t.source == PERTURBED].set_index(keys[:3])["centre_m_mean"]
-    t["centre_m_ratio"] = (t.centre_m_mean.to_numpy()
-                           / ref.reindex(pd.MultiIndex.from_frame(t[keys[:3]])).to_numpy())
-    return t
+    return _error_table(records, ["seq", "model", "type", "source"], ("mean",), ("centre_m",))
 
 
 def markdown_classes(table: pd.DataFrame) -> str:

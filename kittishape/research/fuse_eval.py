@@ -367,8 +367,8 @@ def quality_figures(results: list[TrackletResult], frame_model: LinearModel | No
 
 
 def fused_table(results: list[TrackletResult]) -> list[dict]:
-    """Rows of the fused-shape table: one per car set present (generated cars: procedural,
-    blocks or rounded; meshes)."""
+    """Rows of the fused-shape table: one per car set present (generated cars, of any
+    generator; meshes)."""
     rows = []
     for name, sel in (("generated", [r for r in results if not r.mesh_car]),
                       ("meshes", [r for r in results if r.mesh_car])):

@@ -463,7 +463,7 @@ def _version(sensor: str) -> str:
 def write_gallery(out: Path, count: int = 36, seed: int = 0, generator: str = "procedural"
                   ) -> str:
     """``kittishape gallery``: a PNG of ``count`` cars of ``generator`` (``procedural``, the
-    training cars, or ``blocks`` / ``rounded``: :mod:`kittishape.sim.blocks`); returns what it
+    training cars, or another of :data:`kittishape.sim.blocks.GENERATORS`); returns what it
     drew."""
     from collections import Counter
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
@@ -158,16 +159,16 @@ def generate_car(seed: int, dims: tuple[float, float, float] | None = None,
             style is then ``beyond-<style>``.
     """
     rng = np.random.default_rng(seed)
+    draw = partial(_draw, rng, beyond=beyond)  # the training range's draw, or beyond it
     l, w, h = dims if dims is not None else sample_dims(rng)
     style = style or _style_for(h, l, rng)
     prof = np.array(STYLES[style], dtype=np.float64)
-    prof[1:-1, 0] += _draw(rng, -0.025, 0.025, len(prof) - 2, beyond)
+    prof[1:-1, 0] += draw(-0.025, 0.025, len(prof) - 2)
     # proportions: a monotone warp moves hood, cabin and tail along the length (|a·π| < 1)
-    warp = _draw(rng, -0.06, 0.06, None, beyond)
+    warp = draw(-0.06, 0.06)
     prof[:, 0] = prof[:, 0] + warp * np.sin(np.pi * prof[:, 0])
-    prof[:, 1] = np.clip(prof[:, 1] + _draw(rng, -0.04, 0.04, len(prof), beyond), 0.33, 1.0)
-    prof[[0, -1], 1] = np.clip(prof[[0, -1], 1] + _draw(rng, -0.06, 0.06, 2, beyond), 0.33,
-                               0.62)
+    prof[:, 1] = np.clip(prof[:, 1] + draw(-0.04, 0.04, len(prof)), 0.33, 1.0)
+    prof[[0, -1], 1] = np.clip(prof[[0, -1], 1] + draw(-0.06, 0.06, 2), 0.33, 0.62)
     prof[np.argmax(prof[:, 1]), 1] = 1.0  # the roof touches the box top
     prof[:, 0] = np.maximum.accumulate(prof[:, 0])
 
@@ -175,19 +176,18 @@ def generate_car(seed: int, dims: tuple[float, float, float] | None = None,
     mirror_out = 0.07 if mirrors else 0.0
     half_w = w / 2 - mirror_out
     tall = style in ("suv", "van", "pickup", "crossover", "mpv")
-    clearance = (_draw(rng, 0.12, 0.2, None, beyond) if tall
-                 else _draw(rng, 0.07, 0.15, None, beyond, (0.03, 1.0))) * h
-    belt = _draw(rng, 0.48, 0.64, None, beyond)
-    tumble = _draw(rng, 0.08, 0.32, None, beyond, (0.0, 1.0))
-    boxy = _draw(rng, 2.4, 5.0, None, beyond, (1.6, 8.0))  # superellipse exponent of the sections
-    corner = _draw(rng, 0.62, 0.88, None, beyond, (0.0, 1.0))  # plan-view width left at the bumpers
+    clearance = (draw(0.12, 0.2) if tall else draw(0.07, 0.15, limits=(0.03, 1.0))) * h
+    belt = draw(0.48, 0.64)
+    tumble = draw(0.08, 0.32, limits=(0.0, 1.0))
+    boxy = draw(2.4, 5.0, limits=(1.6, 8.0))  # superellipse exponent of the sections
+    corner = draw(0.62, 0.88, limits=(0.0, 1.0))  # plan-view width left at the bumpers
     # where along each half-length the ends start to round
-    rounded = _draw(rng, 0.74, 0.88, None, beyond)
-    r_wheel = float(np.clip(_draw(rng, 0.18, 0.27, None, beyond) * h, 0.26, 0.45))
-    t_wheel = _draw(rng, 0.17, 0.26, None, beyond)
-    wheelbase = _draw(rng, 0.55, 0.66, None, beyond, (0.0, 0.68)) * l
+    rounded = draw(0.74, 0.88)
+    r_wheel = float(np.clip(draw(0.18, 0.27) * h, 0.26, 0.45))
+    t_wheel = draw(0.17, 0.26)
+    wheelbase = draw(0.55, 0.66, limits=(0.0, 0.68)) * l
     # the wheelbase's centre: the front overhang differs from the rear
-    x_mid = _draw(rng, -0.04, 0.03, None, beyond, (-0.05, 0.04)) * l
+    x_mid = draw(-0.04, 0.03, limits=(-0.05, 0.04)) * l
     room = l / 2 - r_wheel  # the wheels stay inside the length (the training draws always do)
     wheel_x = tuple(float(np.clip(x, -room, room))
                     for x in (x_mid - wheelbase / 2, x_mid + wheelbase / 2))
@@ -250,8 +250,8 @@ def generate_car(seed: int, dims: tuple[float, float, float] | None = None,
             kinds.append(np.full(len(t), 2, np.int8))
     if bumpers:
         # a band at each end, proud of the rounded body: the rear and front faces lidar sees
-        depth = _draw(rng, 0.06, 0.12, None, beyond)
-        tall_b = _draw(rng, 0.12, 0.2, None, beyond) * h
+        depth = draw(0.06, 0.12)
+        tall_b = draw(0.12, 0.2) * h
         for sign in (-1, 1):
             i_e = 0 if sign < 0 else nx - 1
             z_lo = bottom[i_e] + 0.01
