@@ -92,11 +92,14 @@ def export(run_dirs, fmt, out, seq, min_quality, box, overwrite, quiet) -> None:
                    "meshes); repeatable.")
 @click.option("--write-calibration", is_flag=True,
               help="Write the models fitted on --fit as the shipped calibration.")
-@click.option("--select", "selection", type=click.Choice(["sequences", "fit-sets"]),
-              default="sequences", show_default=True,
-              help="How the quality features are chosen: leave one sequence out, or (fit-sets: "
+@click.option("--select", "selection",
+              type=click.Choice(["sequences", "fit-sets", "two-part"]), default="sequences",
+              show_default=True,
+              help="How the quality features are chosen: leave one sequence out; (fit-sets: "
                    "each --fit one kind of car, two at least) the worst rho of a model fitted "
-                   "on one --fit and scored on another.")
+                   "on one --fit and scored on another; or two-part: the tracklet's level as "
+                   "fit-sets, each output's offset from it leave one sequence out on the "
+                   "first --fit.")
 @click.option("--ablations", is_flag=True, help="Fused CD without each step of the fusion.")
 @click.option("--mesh/--no-mesh", "make_mesh", default=True, show_default=True)
 @click.option("--open3d-watertight", is_flag=True,
@@ -119,8 +122,9 @@ def fuse_eval(fit_runs, report_runs, held_runs, write_calibration, selection, ab
         raise UserError("--held-out needs --fit runs")
     if not report_runs and not held_runs:
         raise UserError("nothing to report: pass --report or --held-out runs")
-    if selection == "fit-sets" and len(fit_runs) < 2:
-        raise UserError("--select fit-sets needs two --fit runs at least (one per kind of car)")
+    if selection != "sequences" and len(fit_runs) < 2:
+        raise UserError(f"--select {selection} needs two --fit runs at least (one per kind of "
+                        "car)")
 
     def gather(runs, mesh: bool, o3d: bool, abl: bool):
         return ev.collect(list(runs), mesh_cfg=MeshConfig() if mesh else None,
@@ -130,22 +134,27 @@ def fuse_eval(fit_runs, report_runs, held_runs, write_calibration, selection, ab
     if fit_runs:
         parts = [gather([f], False, False, False) for f in fit_runs]
         fitted = [r for rs in parts for r in rs]
-        sets = ([k for k, rs in enumerate(parts) for _ in rs] if selection == "fit-sets"
+        sets = ([k for k, rs in enumerate(parts) for _ in rs] if selection != "sequences"
                 else None)
-        fm, tm, info = ev.calibrate(fitted, sets)
+        within = 0 if selection == "two-part" else None
+        cal, info = ev.calibrate(fitted, sets, within)
         click.echo(f"quality fitted on {info['frames']} outputs of {info['tracklets']} "
                    f"tracklets ({len(info['groups'])} sequences; features chosen "
                    f"{info['selection']}): output features "
                    f"{', '.join(info['frame_features'])} (rho {info['frame_cv_rho']:.3f}); "
                    f"tracklet features {', '.join(info['tracklet_features'])} (rho "
                    f"{info['tracklet_cv_rho']:.3f})")
+        if within is not None:
+            click.echo(f"  offset within a tracklet: output features "
+                       f"{', '.join(info['within_features'])} (rho "
+                       f"{info['within_cv_rho']:.3f}, on {fit_runs[0]})")
         if write_calibration:
-            click.echo(f"calibration -> {ev.write_calibration(fm, tm, info)}")
+            click.echo(f"calibration -> {ev.write_calibration(cal, info)}")
         if held_runs:
             _print_held_out(ev, fitted, [gather([h], False, False, False) for h in held_runs],
-                            held_runs, sets)
+                            held_runs, sets, within)
     else:
-        fm, tm = load_calibration()
+        cal = load_calibration()
     if not report_runs:
         return
     results = gather(report_runs, make_mesh, open3d_watertight, ablations)
@@ -156,7 +165,7 @@ def fuse_eval(fit_runs, report_runs, held_runs, write_calibration, selection, ab
         click.echo(f"\nMesh (watertight: tracklets with >= {ev.MIN_MESH_OUTPUTS} outputs) "
                    "beside the fused points: mean distance [cm] each way, surface CD x1e4")
         click.echo(ev.format_rows(ev.mesh_table(results)))
-    click.echo("\nQuality: " + _quality_line(ev.quality_figures(results, fm, tm)))
+    click.echo("\nQuality: " + _quality_line(ev.quality_figures(results, cal)))
     secs = [r.seconds for r in results if "mesh" in r.seconds and r.outputs >= 35]
     if secs:
         import numpy as np
@@ -175,10 +184,11 @@ def _quality_line(q: dict) -> str:
             f"{q['rho_tracklets']:.3f}")
 
 
-def _print_held_out(ev, fitted: list, held: list[list], names, sets=None) -> None:
+def _print_held_out(ev, fitted: list, held: list[list], names, sets=None, within=None
+                    ) -> None:
     """The out-of-sample quality figures of each --held-out run and of all of them pooled."""
     pooled = [r for rs in held for r in rs]
-    preds = ev.held_out(fitted, pooled, sets)
+    preds = ev.held_out(fitted, pooled, sets, within)
     click.echo("\nQuality out of sample (each sequence by the calibration fitted on the "
                "other --fit sequences):")
     k = 0

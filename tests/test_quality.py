@@ -4,18 +4,14 @@ figures, the feature choice across fit sets, fuse-eval's usage errors."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from kittishape.products.fuse import FrameInput, fuse
 from tests.helpers import car_points, run
 
 
 def test_quality_ranks_a_shifted_output_below_the_right_ones():
-    from kittishape.products.quality import (
-        FRAME_FEATURES,
-        frame_features,
-        load_calibration,
-        select,
-    )
+    from kittishape.products.quality import frame_features, load_calibration
 
     truth = car_points(7)
     rng = np.random.default_rng(3)
@@ -31,8 +27,7 @@ def test_quality_ranks_a_shifted_output_below_the_right_ones():
                      "x": "1.0", "z": "15.0"})
     fused = fuse(frames)
     x = frame_features(rows, [f.output for f in frames], {}, fused)
-    model, _ = load_calibration()
-    q, cd = model.score(select(x, FRAME_FEATURES, model.features))
+    q, cd = load_calibration().score_frames(x)
     assert q[4] < np.delete(q, 4).min()
     assert cd[4] > np.delete(cd, 4).max()
 
@@ -90,13 +85,64 @@ def test_features_chosen_across_fit_sets_are_the_ones_that_carry():
     assert chosen == ("carries",) and rho > 0.5
 
 
+def _two_kinds(seed: int = 0) -> tuple[list, list[int]]:
+    """Two kinds of car (fit sets 0 and 1, three sequences each). A car's level follows its
+    crop points on both kinds; its frames' offsets follow their agreement, the other way round
+    on kind 1 (a feature that ranks one kind's frames and not the other's)."""
+    from kittishape.products.quality import FRAME_FEATURES
+    from kittishape.research.fuse_eval import TrackletResult
+
+    rng = np.random.default_rng(seed)
+    pts, agr = FRAME_FEATURES.index("log_points"), FRAME_FEATURES.index("log_agreement")
+    out, sets = [], []
+    for kind in (0, 1):
+        for g in range(3):
+            for t in range(4):
+                x = rng.normal(0, 0.05, (15, len(FRAME_FEATURES)))
+                x[:, pts] += rng.normal(0, 1)  # the car: how well it is seen, all frames
+                x[:, agr] = rng.normal(0, 1, 15)
+                log_cd = -x[:, pts] + (0.5 if kind == 0 else -0.5) * x[:, agr]
+                cd = np.exp(log_cd + rng.normal(0, 0.1, 15))
+                out.append(TrackletResult(f"k{kind}/{g:04d}", f"{g}-{t}", False, cd, x,
+                                          float(cd.mean()), float(cd.mean()),
+                                          float(cd.mean())))
+                sets.append(kind)
+    return out, sets
+
+
+def test_a_two_part_score_takes_the_level_and_the_offset_from_their_own_models(tmp_path):
+    """The level (the tracklet mean) is the model fitted across kinds; the ranking within a
+    tracklet is the first kind's model; written and read back, the predictions stay."""
+    from kittishape.products.quality import FRAME_FEATURES, load_calibration, select
+    from kittishape.research.fuse_eval import calibrate, quality_figures, write_calibration
+
+    res, sets = _two_kinds()
+    one, _ = calibrate(res, sets)
+    two, info = calibrate(res, sets, within_set=0)
+    assert "log_agreement" in info["within_features"]
+    for r in res:
+        a, b = one.frame_log_cd(r.x), two.frame_log_cd(r.x)
+        assert abs(a.mean() - b.mean()) < 1e-9
+        w = two.within.predict_log_cd(select(r.x, FRAME_FEATURES, two.within.features))
+        np.testing.assert_allclose(b - b.mean(), w - w.mean(), atol=1e-9)
+    kind0 = [r for r, s in zip(res, sets) if s == 0]
+    assert (quality_figures(kind0, two)["rho_within_tracklet_median"]
+            > quality_figures(kind0, one)["rho_within_tracklet_median"] + 0.3)
+    back = load_calibration(write_calibration(two, info, tmp_path / "cal.json"))
+    for r in res[:5]:
+        np.testing.assert_allclose(back.frame_log_cd(r.x), two.frame_log_cd(r.x), rtol=1e-12)
+        assert back.score_tracklet(r.x, back.frame_log_cd(r.x)) == pytest.approx(
+            two.score_tracklet(r.x, two.frame_log_cd(r.x)))
+
+
 def test_fuse_eval_refuses_held_out_without_a_fit_and_an_empty_report(tmp_path):
     res = run("fuse-eval", "--held-out", tmp_path)
     assert res.exit_code == 2 and "--held-out needs --fit" in res.output
     res = run("fuse-eval")
     assert res.exit_code == 2 and "nothing to report" in res.output
-    res = run("fuse-eval", "--fit", tmp_path, "--select", "fit-sets", "--held-out", tmp_path)
-    assert res.exit_code == 2 and "needs two --fit runs" in res.output
+    for how in ("fit-sets", "two-part"):
+        res = run("fuse-eval", "--fit", tmp_path, "--select", how, "--held-out", tmp_path)
+        assert res.exit_code == 2 and f"--select {how} needs two --fit runs" in res.output
 
 
 def test_unseen_share_is_the_part_of_the_car_no_crop_saw():

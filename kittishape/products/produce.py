@@ -45,12 +45,9 @@ from kittishape.products.inputs import (
 from kittishape.products.mesh import MeshConfig, mesh_points
 from kittishape.products.quality import (
     CALIBRATION,
-    FRAME_FEATURES,
-    TRACKLET_FEATURES,
+    Calibration,
     frame_features,
     load_calibration,
-    select,
-    tracklet_features,
 )
 
 PRODUCTS_VERSION = 1  # fused.json's layout; another value is made again
@@ -168,7 +165,7 @@ def fuse_after_complete(seq_dir: Path, quiet: bool, warn) -> FuseSummary | None:
 
 def _fuse_locked(info: RunInfo, opts: FuseOptions, quiet: bool, say) -> FuseSummary:
     seq_dir = info.seq_dir
-    frame_model, tracklet_model = load_calibration()
+    cal = load_calibration()
     fid = read_fidelity(seq_dir)
     ident = opts.identity()
     summary = FuseSummary(seq_dir)
@@ -188,8 +185,7 @@ def _fuse_locked(info: RunInfo, opts: FuseOptions, quiet: bool, say) -> FuseSumm
                 rec = old
                 summary.reused += rec["tracklet"]["status"] == "fused"
             else:
-                rec = _fuse_tracklet(seq_dir, d, key, rows, ok, opts, fid.get(key, {}),
-                                     frame_model, tracklet_model)
+                rec = _fuse_tracklet(seq_dir, d, key, rows, ok, opts, fid.get(key, {}), cal)
                 rec["key"], rec["identity"] = digest, ident
                 # written last: its presence (with this key) marks the tracklet done
                 atomic_write_text(d / "fused.json", json.dumps(rec, default=_num))
@@ -215,7 +211,7 @@ def _fuse_locked(info: RunInfo, opts: FuseOptions, quiet: bool, say) -> FuseSumm
 
 def _fuse_tracklet(seq_dir: Path, d: Path, key: str, rows: list[dict[str, str]],
                    ok: list[dict[str, str]], opts: FuseOptions,
-                   fid: dict[int, tuple[float, float]], frame_model, tracklet_model) -> dict:
+                   fid: dict[int, tuple[float, float]], cal: Calibration) -> dict:
     """One tracklet's products (files written) and its record."""
     first = rows[0]
     t: dict = {c: None for c in TRACKLET_COLUMNS}  # None: empty, and numbers stay numbers
@@ -248,10 +244,9 @@ def _fuse_tracklet(seq_dir: Path, d: Path, key: str, rows: list[dict[str, str]],
         t.update(mesh_vertices=len(m.vertices), mesh_triangles=len(m.triangles),
                  mesh_depth=m.depth, watertight=int(m.watertight), mesh=f"{d.name}/mesh.ply")
     x = frame_features(ok, [f.output for f in frames], fid, fused)
-    q, cd = frame_model.score(select(x, FRAME_FEATURES, frame_model.features))
-    tx = tracklet_features(x, np.log(cd))[None]
-    tq, tcd = tracklet_model.score(select(tx, TRACKLET_FEATURES, tracklet_model.features))
-    t.update(quality=float(tq[0]), expected_cd_x1e4=float(tcd[0]))
+    q, cd = cal.score_frames(x)
+    tq, tcd = cal.score_tracklet(x, np.log(cd))
+    t.update(quality=tq, expected_cd_x1e4=tcd)
     per = [{"frame": int(r["frame"]), "quality": float(q[i]), "expected_cd_x1e4": float(cd[i]),
             "residual": float(fused.residual[i]), "agreement": float(fused.agreement[i])}
            for i, r in enumerate(ok)]

@@ -27,8 +27,15 @@ A linear model of log(CD ×10⁴ to truth) on the standardised features, fitted 
 (ridge ``alpha``) on simulated sequences (:func:`fit`), predicts the CD; the score is
 ``quality = c0 / (c0 + predicted CD)`` in (0, 1), 0.5 at the calibration set's median CD c0,
 higher is better. The tracklet's score is the same form over tracklet features
-(:data:`TRACKLET_FEATURES`) against the fused shape's CD. The calibration ships as
-``calibration.json`` beside this module (``kittishape fuse-eval --write-calibration`` writes it).
+(:data:`TRACKLET_FEATURES`) against the fused shape's CD.
+
+A :class:`Calibration` may have two parts: the tracklet's level (the mean of its outputs'
+predictions) from one model and each output's offset from that mean from another
+(``within``). The features that rank cars (how well a car is seen) carry from one kind of car
+to another; those that rank one car's frames (agreement with the others) do not, but they
+are the ones that tell a tracklet's bad frames from its good ones (docs/history.md). The
+calibration ships as ``calibration.json`` beside this module (``kittishape fuse-eval
+--write-calibration`` writes it).
 """
 
 from __future__ import annotations
@@ -115,11 +122,53 @@ def select(x: np.ndarray, names: tuple[str, ...], want: tuple[str, ...]) -> np.n
     return x[:, [names.index(n) for n in want]]
 
 
-def load_calibration(path: Path = CALIBRATION) -> tuple[LinearModel, LinearModel]:
-    """The (per-output, per-tracklet) models shipped in ``calibration.json``."""
+@dataclass
+class Calibration:
+    """The quality models: per output (``frame``, and ``within`` for the offset of an output
+    from its tracklet's level where the score has two parts) and per tracklet."""
+
+    frame: LinearModel
+    tracklet: LinearModel
+    within: LinearModel | None = None
+
+    def frame_log_cd(self, x: np.ndarray) -> np.ndarray:
+        """(F,) predicted log CD ×10⁴ of one tracklet's F outputs from their features
+        (F, len(FRAME_FEATURES)): ``frame``'s, or with ``within`` its tracklet mean plus
+        ``within``'s offset from its own tracklet mean."""
+        lp = self.frame.predict_log_cd(select(x, FRAME_FEATURES, self.frame.features))
+        if self.within is None:
+            return lp
+        w = self.within.predict_log_cd(select(x, FRAME_FEATURES, self.within.features))
+        return lp.mean() + (w - w.mean())
+
+    def score_frames(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(quality (F,), predicted CD ×10⁴ (F,)) of one tracklet's outputs."""
+        cd = np.exp(self.frame_log_cd(x))
+        return self.frame.c0 / (self.frame.c0 + cd), cd
+
+    def score_tracklet(self, x: np.ndarray, frame_log_cd: np.ndarray) -> tuple[float, float]:
+        """(quality, predicted CD ×10⁴ of the fused shape) of a tracklet from its outputs'
+        features (F, …) and predicted log CD (F,)."""
+        tx = tracklet_features(x, frame_log_cd)[None]
+        q, cd = self.tracklet.score(select(tx, TRACKLET_FEATURES, self.tracklet.features))
+        return float(q[0]), float(cd[0])
+
+    def to_dict(self) -> dict:
+        d = {"frame": self.frame.to_dict(), "tracklet": self.tracklet.to_dict()}
+        if self.within is not None:
+            d["within"] = self.within.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Calibration:
+        return cls(LinearModel.from_dict(d["frame"]), LinearModel.from_dict(d["tracklet"]),
+                   LinearModel.from_dict(d["within"]) if d.get("within") else None)
+
+
+def load_calibration(path: Path = CALIBRATION) -> Calibration:
+    """The quality models shipped in ``calibration.json``."""
     try:
-        d = json.loads(Path(path).read_text(encoding="utf-8"))
-        return LinearModel.from_dict(d["frame"]), LinearModel.from_dict(d["tracklet"])
+        return Calibration.from_dict(json.loads(Path(path).read_text(encoding="utf-8")))
     except (OSError, ValueError, KeyError, TypeError):
         raise UserError(f"{path}: the quality calibration is missing or unreadable "
                         "(kittishape fuse-eval --write-calibration writes it)") from None

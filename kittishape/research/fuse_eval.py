@@ -50,7 +50,7 @@ from kittishape.products.quality import (
     CALIBRATION,
     FRAME_FEATURES,
     TRACKLET_FEATURES,
-    LinearModel,
+    Calibration,
     fit,
     frame_features,
     select,
@@ -263,14 +263,37 @@ def _select_across(x: np.ndarray, y: np.ndarray, sets: np.ndarray, names: tuple[
     return _choose(names, lambda c, sub: _across_rho(x[:, c], y, sets, sub), max_k)
 
 
-def calibrate(results: list[TrackletResult], sets: list[int] | None = None
-              ) -> tuple[LinearModel, LinearModel, dict]:
+def calibrate(results: list[TrackletResult], sets: list[int] | None = None,
+              within_set: int | None = None) -> tuple[Calibration, dict]:
     """Fit the per-output and the per-tracklet model on ``results`` (see the module docs).
 
     ``sets``: each result's fit set (one per kind of car, e.g. the procedural and the block
     cars); given (two sets or more), the features are chosen by :func:`_select_across` among
     every feature, else by leave-one-sequence-out ρ among :data:`FRAME_CANDIDATES`.
+    ``within_set``: a two-part score (``fuse-eval --select two-part``): the tracklet's level
+    as above, and each output's offset from it by the per-output model of fit set
+    ``within_set`` alone, its features chosen leave one sequence out.
     """
+    cal, info = _calibrate(results, sets)
+    if within_set is None:
+        return cal, info
+    if sets is None:
+        raise UserError("a two-part score needs fit sets")
+    own = [r for r, s in zip(results, sets) if s == within_set]
+    if len({r.group for r in own}) < 2:
+        raise UserError("a two-part score's within-tracklet part needs two sequences of "
+                        "its fit set at least")
+    within, winfo = _calibrate(own)
+    cal.within = within.frame
+    info.update(selection="two-part: the level across fit sets, the offset within a "
+                "tracklet by leave one sequence out on the first fit set",
+                within_features=winfo["frame_features"], within_cv_rho=winfo["frame_cv_rho"],
+                within_frames=winfo["frames"], within_groups=winfo["groups"])
+    return cal, info
+
+
+def _calibrate(results: list[TrackletResult], sets: list[int] | None = None
+               ) -> tuple[Calibration, dict]:
     x = np.concatenate([r.x for r in results])
     y = np.concatenate([r.frame_cd for r in results])
     g = _groups(results)
@@ -299,35 +322,32 @@ def calibrate(results: list[TrackletResult], sets: list[int] | None = None
             "groups": sorted(set(g.tolist())),
             "frame_top": [[s, list(c)] for s, c in top],
             "tracklet_top": [[s, list(c)] for s, c in ttop]}
-    return frame_model, tracklet_model, info
+    return Calibration(frame_model, tracklet_model), info
 
 
-def write_calibration(frame_model: LinearModel, tracklet_model: LinearModel, info: dict,
-                      path: Path = CALIBRATION) -> Path:
-    atomic_write_text(Path(path), json.dumps({"frame": frame_model.to_dict(),
-                                              "tracklet": tracklet_model.to_dict(),
-                                              "fitted": info}, indent=1) + "\n")
+def write_calibration(cal: Calibration, info: dict, path: Path = CALIBRATION) -> Path:
+    atomic_write_text(Path(path), json.dumps({**cal.to_dict(), "fitted": info}, indent=1)
+                      + "\n")
     return Path(path)
 
 
 # ---------------------------------------------------------------------------------- report
-def predictions(results: list[TrackletResult], frame_model: LinearModel,
-                tracklet_model: LinearModel) -> list[tuple[np.ndarray, float]]:
+def predictions(results: list[TrackletResult], cal: Calibration
+                ) -> list[tuple[np.ndarray, float]]:
     """Per tracklet: the predicted log CD of its outputs (F,) and its fused shape's predicted
     CD."""
     out = []
     for r in results:
-        lp = frame_model.predict_log_cd(select(r.x, FRAME_FEATURES, frame_model.features))
-        tx = tracklet_features(r.x, lp)[None]
-        _, tcd = tracklet_model.score(select(tx, TRACKLET_FEATURES, tracklet_model.features))
-        out.append((lp, float(tcd[0])))
+        lp = cal.frame_log_cd(r.x)
+        out.append((lp, cal.score_tracklet(r.x, lp)[1]))
     return out
 
 
 def held_out(fit_results: list[TrackletResult], results: list[TrackletResult],
-             sets: list[int] | None = None) -> list[tuple[np.ndarray, float]]:
+             sets: list[int] | None = None, within_set: int | None = None
+             ) -> list[tuple[np.ndarray, float]]:
     """:func:`predictions` of ``results``, each sequence's by the calibration
-    (:func:`calibrate`, its feature choice included, ``sets`` those of ``fit_results``)
+    (:func:`calibrate`, its feature choice included, ``sets`` and ``within_set`` as there)
     fitted on the ``fit_results`` of the other sequences: out of sample for a sequence of the
     fit set, the full fit for any other."""
     out: list = [None] * len(results)
@@ -337,21 +357,21 @@ def held_out(fit_results: list[TrackletResult], results: list[TrackletResult],
         if len({r.group for r in rest}) < 2:
             raise UserError("held-out figures need at least two fit sequences besides the one "
                             "held out")
-        fm, tm, _ = calibrate(rest, None if sets is None else [sets[i] for i in keep])
+        cal, _ = calibrate(rest, None if sets is None else [sets[i] for i in keep],
+                           within_set)
         idx = [i for i, r in enumerate(results) if r.group == grp]
-        for i, p in zip(idx, predictions([results[i] for i in idx], fm, tm)):
+        for i, p in zip(idx, predictions([results[i] for i in idx], cal)):
             out[i] = p
     return out
 
 
-def quality_figures(results: list[TrackletResult], frame_model: LinearModel | None = None,
-                    tracklet_model: LinearModel | None = None,
+def quality_figures(results: list[TrackletResult], cal: Calibration | None = None,
                     preds: list[tuple[np.ndarray, float]] | None = None) -> dict[str, float]:
     """ρ (predicted vs true CD) over outputs and over tracklets; the share of the worst decile
     (by true CD) in the decile predicted worst (the lowest quality); the median ρ within a
-    tracklet. From the two models, or from ``preds`` (:func:`predictions`, :func:`held_out`)."""
+    tracklet. From a calibration, or from ``preds`` (:func:`predictions`, :func:`held_out`)."""
     if preds is None:
-        preds = predictions(results, frame_model, tracklet_model)
+        preds = predictions(results, cal)
     y = np.concatenate([r.frame_cd for r in results])
     lp = np.concatenate([p for p, _ in preds])
     worst = y >= np.quantile(y, 0.9)
