@@ -100,20 +100,24 @@ def export(run_dirs, fmt, out, seq, min_quality, box, overwrite, quiet) -> None:
                    "on one --fit and scored on another; or two-part: the tracklet's level as "
                    "fit-sets, each output's offset from it leave one sequence out on the "
                    "first --fit.")
+@click.option("--within-features", default=None, metavar="F1,F2,...",
+              help="--select two-part: the output features of the offset within a tracklet "
+                   "(fitted on the first --fit) instead of choosing them, e.g. "
+                   "log_points,log_agreement,trk_log_cross.")
 @click.option("--ablations", is_flag=True, help="Fused CD without each step of the fusion.")
 @click.option("--mesh/--no-mesh", "make_mesh", default=True, show_default=True)
 @click.option("--open3d-watertight", is_flag=True,
               help="Also open3d's is_watertight (self-intersections too; seconds per mesh).")
 @click.option("--quiet", "-q", is_flag=True)
-def fuse_eval(fit_runs, report_runs, held_runs, write_calibration, selection, ablations,
-              make_mesh, open3d_watertight, quiet) -> None:
+def fuse_eval(fit_runs, report_runs, held_runs, write_calibration, selection, within_features,
+              ablations, make_mesh, open3d_watertight, quiet) -> None:
     """Print the products' figures against truth on simulated sequences: fused shape vs the
     best and the mean frame, mesh <-> truth distances and the watertight share, and the
     quality score's Spearman correlation with CD to truth (on --report with the fitted or
     the shipped calibration; on --held-out out of sample)."""
     from kittishape import progress
     from kittishape.products.mesh import MeshConfig
-    from kittishape.products.quality import load_calibration
+    from kittishape.products.quality import check_features, load_calibration
     from kittishape.research import fuse_eval as ev
 
     if write_calibration and not fit_runs:
@@ -122,6 +126,10 @@ def fuse_eval(fit_runs, report_runs, held_runs, write_calibration, selection, ab
         raise UserError("--held-out needs --fit runs")
     if not report_runs and not held_runs:
         raise UserError("nothing to report: pass --report or --held-out runs")
+    if within_features is not None and selection != "two-part":
+        raise UserError("--within-features needs --select two-part")
+    wf = (check_features(f.strip() for f in within_features.split(",") if f.strip())
+          if within_features else None)
     if selection != "sequences" and len(fit_runs) < 2:
         raise UserError(f"--select {selection} needs two --fit runs at least (one per kind of "
                         "car)")
@@ -137,7 +145,7 @@ def fuse_eval(fit_runs, report_runs, held_runs, write_calibration, selection, ab
         sets = ([k for k, rs in enumerate(parts) for _ in rs] if selection != "sequences"
                 else None)
         within = 0 if selection == "two-part" else None
-        cal, info = ev.calibrate(fitted, sets, within)
+        cal, info = ev.calibrate(fitted, sets, within, wf)
         click.echo(f"quality fitted on {info['frames']} outputs of {info['tracklets']} "
                    f"tracklets ({len(info['groups'])} sequences; features chosen "
                    f"{info['selection']}): output features "
@@ -152,7 +160,7 @@ def fuse_eval(fit_runs, report_runs, held_runs, write_calibration, selection, ab
             click.echo(f"calibration -> {ev.write_calibration(cal, info)}")
         if held_runs:
             _print_held_out(ev, fitted, [gather([h], False, False, False) for h in held_runs],
-                            held_runs, sets, within)
+                            held_runs, sets, within, wf)
     else:
         cal = load_calibration()
     if not report_runs:
@@ -184,11 +192,11 @@ def _quality_line(q: dict) -> str:
             f"{q['rho_tracklets']:.3f}")
 
 
-def _print_held_out(ev, fitted: list, held: list[list], names, sets=None, within=None
-                    ) -> None:
+def _print_held_out(ev, fitted: list, held: list[list], names, sets=None, within=None,
+                    within_features=None) -> None:
     """The out-of-sample quality figures of each --held-out run and of all of them pooled."""
     pooled = [r for rs in held for r in rs]
-    preds = ev.held_out(fitted, pooled, sets, within)
+    preds = ev.held_out(fitted, pooled, sets, within, within_features)
     click.echo("\nQuality out of sample (each sequence by the calibration fitted on the "
                "other --fit sequences):")
     k = 0

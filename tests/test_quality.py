@@ -135,11 +135,36 @@ def test_a_two_part_score_takes_the_level_and_the_offset_from_their_own_models(t
             two.score_tracklet(r.x, two.frame_log_cd(r.x)))
 
 
+def test_a_two_part_score_can_keep_the_offset_features_it_is_given():
+    """Given its features, the offset is the least-squares fit of the first kind on them (as
+    a calibration fitted on that kind alone): nothing chosen; an unknown name is refused."""
+    from kittishape.errors import UserError
+    from kittishape.products.quality import FRAME_FEATURES, fit, select
+    from kittishape.research.fuse_eval import calibrate
+
+    res, sets = _two_kinds(1)
+    want = ("log_points", "log_agreement")
+    cal, info = calibrate(res, sets, within_set=0, within_features=want)
+    kind0 = [r for r, s in zip(res, sets) if s == 0]
+    alone = fit(select(np.concatenate([r.x for r in kind0]), FRAME_FEATURES, want),
+                np.concatenate([r.frame_cd for r in kind0]), want)
+    assert cal.within.features == want == tuple(info["within_features"])
+    np.testing.assert_allclose(cal.within.weights, alone.weights)
+    with pytest.raises(UserError, match="unknown quality feature"):
+        calibrate(res, sets, within_set=0, within_features=("log_agreemnt",))
+
+
 def test_fuse_eval_refuses_held_out_without_a_fit_and_an_empty_report(tmp_path):
     res = run("fuse-eval", "--held-out", tmp_path)
     assert res.exit_code == 2 and "--held-out needs --fit" in res.output
     res = run("fuse-eval")
     assert res.exit_code == 2 and "nothing to report" in res.output
+    res = run("fuse-eval", "--fit", tmp_path, "--within-features", "log_points", "--report",
+              tmp_path)
+    assert res.exit_code == 2 and "--within-features needs --select two-part" in res.output
+    res = run("fuse-eval", "--fit", tmp_path, "--fit", tmp_path, "--select", "two-part",
+              "--within-features", "log_pints", "--report", tmp_path)
+    assert res.exit_code == 2 and "unknown quality feature(s): log_pints" in res.output
     for how in ("fit-sets", "two-part"):
         res = run("fuse-eval", "--fit", tmp_path, "--select", how, "--held-out", tmp_path)
         assert res.exit_code == 2 and f"--select {how} needs two --fit runs" in res.output

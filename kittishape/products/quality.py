@@ -117,6 +117,16 @@ def fit(x: np.ndarray, cd: np.ndarray, features: tuple[str, ...], alpha: float =
     return LinearModel(tuple(features), mu, sd, w, float(b), float(np.median(np.exp(y))), fill)
 
 
+def check_features(names) -> tuple[str, ...]:
+    """``names`` as a tuple of per-output features; UserError naming any unknown one."""
+    names = tuple(names)
+    unknown = sorted(set(names) - set(FRAME_FEATURES))
+    if unknown:
+        raise UserError(f"unknown quality feature(s): {', '.join(unknown)} (known: "
+                        f"{', '.join(FRAME_FEATURES)})")
+    return names
+
+
 def select(x: np.ndarray, names: tuple[str, ...], want: tuple[str, ...]) -> np.ndarray:
     """The columns ``want`` of (N, len(names)) features named ``names``."""
     return x[:, [names.index(n) for n in want]]

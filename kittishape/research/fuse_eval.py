@@ -51,6 +51,7 @@ from kittishape.products.quality import (
     FRAME_FEATURES,
     TRACKLET_FEATURES,
     Calibration,
+    check_features,
     fit,
     frame_features,
     select,
@@ -264,7 +265,8 @@ def _select_across(x: np.ndarray, y: np.ndarray, sets: np.ndarray, names: tuple[
 
 
 def calibrate(results: list[TrackletResult], sets: list[int] | None = None,
-              within_set: int | None = None) -> tuple[Calibration, dict]:
+              within_set: int | None = None, within_features: tuple[str, ...] | None = None
+              ) -> tuple[Calibration, dict]:
     """Fit the per-output and the per-tracklet model on ``results`` (see the module docs).
 
     ``sets``: each result's fit set (one per kind of car, e.g. the procedural and the block
@@ -272,8 +274,11 @@ def calibrate(results: list[TrackletResult], sets: list[int] | None = None,
     every feature, else by leave-one-sequence-out ρ among :data:`FRAME_CANDIDATES`.
     ``within_set``: a two-part score (``fuse-eval --select two-part``): the tracklet's level
     as above, and each output's offset from it by the per-output model of fit set
-    ``within_set`` alone, its features chosen leave one sequence out.
+    ``within_set`` alone, on ``within_features`` or, without them, on features chosen leave
+    one sequence out.
     """
+    if within_features is not None:
+        check_features(within_features)
     cal, info = _calibrate(results, sets)
     if within_set is None:
         return cal, info
@@ -283,22 +288,25 @@ def calibrate(results: list[TrackletResult], sets: list[int] | None = None,
     if len({r.group for r in own}) < 2:
         raise UserError("a two-part score's within-tracklet part needs two sequences of "
                         "its fit set at least")
-    within, winfo = _calibrate(own)
+    within, winfo = _calibrate(own, features=within_features)
     cal.within = within.frame
     info.update(selection="two-part: the level across fit sets, the offset within a "
-                "tracklet by leave one sequence out on the first fit set",
+                "tracklet on the first fit set",
                 within_features=winfo["frame_features"], within_cv_rho=winfo["frame_cv_rho"],
                 within_frames=winfo["frames"], within_groups=winfo["groups"])
     return cal, info
 
 
-def _calibrate(results: list[TrackletResult], sets: list[int] | None = None
-               ) -> tuple[Calibration, dict]:
+def _calibrate(results: list[TrackletResult], sets: list[int] | None = None,
+               features: tuple[str, ...] | None = None) -> tuple[Calibration, dict]:
     x = np.concatenate([r.x for r in results])
     y = np.concatenate([r.frame_cd for r in results])
     g = _groups(results)
     across = sets is not None and len(set(sets)) > 1
-    if across:
+    if features is not None:
+        feats, top = check_features(features), []
+        rho = _cv_rho(select(x, FRAME_FEATURES, feats), y, g, feats)
+    elif across:
         fs = np.concatenate([[s] * r.outputs for s, r in zip(sets, results)])
         feats, rho, top = _select_across(x, y, fs, FRAME_FEATURES)
     else:
@@ -344,10 +352,11 @@ def predictions(results: list[TrackletResult], cal: Calibration
 
 
 def held_out(fit_results: list[TrackletResult], results: list[TrackletResult],
-             sets: list[int] | None = None, within_set: int | None = None
+             sets: list[int] | None = None, within_set: int | None = None,
+             within_features: tuple[str, ...] | None = None
              ) -> list[tuple[np.ndarray, float]]:
     """:func:`predictions` of ``results``, each sequence's by the calibration
-    (:func:`calibrate`, its feature choice included, ``sets`` and ``within_set`` as there)
+    (:func:`calibrate`, its feature choice included, ``sets`` and the within part as there)
     fitted on the ``fit_results`` of the other sequences: out of sample for a sequence of the
     fit set, the full fit for any other."""
     out: list = [None] * len(results)
@@ -358,7 +367,7 @@ def held_out(fit_results: list[TrackletResult], results: list[TrackletResult],
             raise UserError("held-out figures need at least two fit sequences besides the one "
                             "held out")
         cal, _ = calibrate(rest, None if sets is None else [sets[i] for i in keep],
-                           within_set)
+                           within_set, within_features)
         idx = [i for i, r in enumerate(results) if r.group == grp]
         for i, p in zip(idx, predictions([results[i] for i in idx], cal)):
             out[i] = p
