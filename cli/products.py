@@ -98,8 +98,8 @@ def export(run_dirs, fmt, out, seq, min_quality, box, overwrite, quiet) -> None:
               help="How the quality features are chosen: leave one sequence out; (fit-sets: "
                    "each --fit one kind of car, two at least) the worst rho of a model fitted "
                    "on one --fit and scored on another; or two-part: the tracklet's level as "
-                   "fit-sets, each output's offset from it leave one sequence out on the "
-                   "first --fit.")
+                   "fit-sets, each output's offset from it fitted on the first --fit "
+                   "(features chosen leave one sequence out, or --within-features).")
 @click.option("--within-features", default=None, metavar="F1,F2,...",
               help="--select two-part: the output features of the offset within a tracklet "
                    "(fitted on the first --fit) instead of choosing them, e.g. "
