@@ -32,6 +32,26 @@ def test_quality_ranks_a_shifted_output_below_the_right_ones():
     assert cd[4] > np.delete(cd, 4).max()
 
 
+def test_a_feature_beyond_the_calibration_sets_range_is_taken_at_its_end():
+    """An output far outside what the model was fitted on (the crops themselves have no
+    unseen part: the log of a zero share) gets the prediction of the fit set's extreme, not
+    a linear extrapolation to a CD of zero; inside the range nothing changes; a model read
+    from a calibration without the range extrapolates as before."""
+    from kittishape.products.quality import LinearModel, fit
+
+    rng = np.random.default_rng(2)
+    x = rng.uniform(-3.0, 0.0, (200, 1))
+    model = fit(x, np.exp(2.0 + x[:, 0] + rng.normal(0, 0.1, 200)), ("log_unseen",))
+    edge = model.predict_log_cd(np.array([[x.min()]]))
+    np.testing.assert_allclose(model.predict_log_cd(np.array([[-40.0]])), edge)
+    inside = x[:5]
+    np.testing.assert_allclose(model.predict_log_cd(inside), model.bias + (
+        (inside - model.mean) / model.std) @ model.weights)
+    old = model.to_dict()
+    del old["lo"], old["hi"]
+    assert LinearModel.from_dict(old).predict_log_cd(np.array([[-40.0]]))[0] < edge[0] - 20
+
+
 def _synthetic_results(seed: int = 0) -> list:
     """Tracklets of four sequences whose log CD follows the crop points' log, with noise."""
     from kittishape.products.quality import FRAME_FEATURES

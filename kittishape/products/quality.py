@@ -76,10 +76,17 @@ class LinearModel:
     bias: float
     c0: float
     fill: np.ndarray  # a feature's value where it is missing (the calibration set's median)
+    # the calibration set's range of each feature: a value beyond it is taken at its end, so
+    # that an output unlike any the model was fitted on (e.g. the crops themselves, which no
+    # part of is unseen) gets the score of the most extreme one it saw, not an extrapolation
+    lo: np.ndarray | None = None
+    hi: np.ndarray | None = None
 
     def predict_log_cd(self, x: np.ndarray) -> np.ndarray:
         """(N,) predicted log CD of (N, F) features (NaN → the fill values)."""
         x = np.where(np.isfinite(x), x, self.fill)
+        if self.lo is not None and self.hi is not None:
+            x = np.clip(x, self.lo, self.hi)
         return self.bias + ((x - self.mean) / self.std) @ self.weights
 
     def score(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -88,15 +95,20 @@ class LinearModel:
         return self.c0 / (self.c0 + cd), cd
 
     def to_dict(self) -> dict:
-        return {"features": list(self.features), "mean": self.mean.tolist(),
-                "std": self.std.tolist(), "weights": self.weights.tolist(),
-                "bias": self.bias, "c0": self.c0, "fill": self.fill.tolist()}
+        d = {"features": list(self.features), "mean": self.mean.tolist(),
+             "std": self.std.tolist(), "weights": self.weights.tolist(),
+             "bias": self.bias, "c0": self.c0, "fill": self.fill.tolist()}
+        if self.lo is not None and self.hi is not None:
+            d.update(lo=self.lo.tolist(), hi=self.hi.tolist())
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> LinearModel:
         return cls(tuple(d["features"]), np.array(d["mean"]), np.array(d["std"]),
                    np.array(d["weights"]), float(d["bias"]), float(d["c0"]),
-                   np.array(d["fill"]))
+                   np.array(d["fill"]),
+                   np.array(d["lo"]) if "lo" in d else None,
+                   np.array(d["hi"]) if "hi" in d else None)
 
 
 def fit(x: np.ndarray, cd: np.ndarray, features: tuple[str, ...], alpha: float = 1.0
@@ -114,7 +126,8 @@ def fit(x: np.ndarray, cd: np.ndarray, features: tuple[str, ...], alpha: float =
     z = (x - mu) / sd
     b = y.mean()
     w = np.linalg.solve(z.T @ z + alpha * np.eye(z.shape[1]), z.T @ (y - b))
-    return LinearModel(tuple(features), mu, sd, w, float(b), float(np.median(np.exp(y))), fill)
+    return LinearModel(tuple(features), mu, sd, w, float(b), float(np.median(np.exp(y))), fill,
+                       x.min(0), x.max(0))
 
 
 def check_features(names) -> tuple[str, ...]:
