@@ -21,6 +21,8 @@ another. Leave-one-sequence-out cross-validation picks the features (the fewest 
 the best ρ), or, given fit sets of different kinds of car (``fuse-eval --select fit-sets``),
 the worst ρ of a model fitted on one kind and scored on another does: a calibration fitted on
 one kind collapsed on the other (history.md), and the cars it is used on are of neither.
+A two-part calibration (``--select two-part``) takes the tracklet's level from that choice
+and each output's offset within its tracklet from a model of the first fit set alone.
 :func:`held_out` gives the same figures out of sample on the fit set itself (each sequence
 predicted by a calibration fitted without it), which is how a fit set is judged without the
 validation meshes.
