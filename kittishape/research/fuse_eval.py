@@ -279,18 +279,17 @@ def calibrate(results: list[TrackletResult], sets: list[int] | None = None,
     ``within_set`` alone, on ``within_features`` or, without them, on features chosen leave
     one sequence out.
     """
-    if within_features is not None:
-        check_features(within_features)
-    cal, info = _calibrate(results, sets)
     if within_set is None:
-        return cal, info
+        return _calibrate(results, sets)
     if sets is None:
         raise UserError("a two-part score needs fit sets")
     own = [r for r, s in zip(results, sets) if s == within_set]
     if len({r.group for r in own}) < 2:
         raise UserError("a two-part score's within-tracklet part needs two sequences of "
                         "its fit set at least")
+    # the cheap part first: a bad feature name fails before the across-sets choice runs
     within, winfo = _calibrate(own, features=within_features)
+    cal, info = _calibrate(results, sets)
     cal.within = within.frame
     info.update(selection="two-part: the level across fit sets, the offset within a "
                 "tracklet on the first fit set",
